@@ -60,6 +60,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from occjax.xla_cpu import materialize
+
 # ``ground_mask`` threshold used by the benchmark and the tests, m: the sensor noise plus the
 # roughness of grass and curbs the polar model smooths over.
 DEFAULT_MASK_THRESHOLD = 0.15
@@ -262,13 +264,37 @@ def ground_mask(
 # ----------------------------------------------------------------------------------- prototypes
 
 
+# atan(a) ~ a * P(a^2) on [0, 1] (least-squares fit at Chebyshev nodes), max error 1.2e-7 rad
+_ATAN_COEFS = (0.9999993443489075, -0.33329862356185913, 0.19946566224098206,
+               -0.1390863060951233, 0.096421979367733, -0.05591230094432831,
+               0.021862925961613655, -0.004054555203765631)
+
+
+def fast_atan2(y, x):
+    """``arctan2(y, x)`` in rad, [-pi, pi], to within 4e-7 rad (f32), by octant reduction and a
+    polynomial: about a fifth of the cost of XLA:CPU's ``atan2``, which dominates the binning
+    of a whole scan. Broadcasts. At the origin (no direction) it gives 0 for either signed zero.
+    """
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    hi, lo = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
+    a = lo / jnp.where(hi > 0, hi, 1.0)
+    a2 = a * a
+    p = jnp.float32(_ATAN_COEFS[-1])
+    for c in _ATAN_COEFS[-2::-1]:
+        p = p * a2 + jnp.float32(c)
+    t = a * p
+    t = jnp.where(ay > ax, jnp.float32(np.pi / 2) - t, t)
+    t = jnp.where(x < 0, jnp.float32(np.pi) - t, t)
+    return jnp.where(y < 0, -t, t)
+
+
 def _cells(points, mask, config: GroundConfig):
     """Per point: flat cell index in [0, S*B] (S*B = outside the grid), range, height, in-grid."""
     points = jnp.asarray(points, jnp.float32)
     S, B = config.num_sectors, config.num_bins
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
     r = jnp.hypot(x, y)
-    sec = jnp.floor((jnp.arctan2(y, x) + jnp.pi) * (S / (2 * jnp.pi))).astype(jnp.int32)
+    sec = jnp.floor((fast_atan2(y, x) + jnp.pi) * (S / (2 * jnp.pi))).astype(jnp.int32)
     sec = jnp.clip(sec, 0, S - 1)
     b = jnp.floor((r - config.min_range) / config.bin_size).astype(jnp.int32)
     ok = (r >= config.min_range) & (b < B) & (z <= config.max_height) & jnp.isfinite(z)
@@ -290,7 +316,7 @@ def bin_prototypes(points, mask, config: GroundConfig):
       ``inf`` where empty; the smallest range among tied lowest points) and (S, B) bool non-empty.
     """
     S, B = config.num_sectors, config.num_bins
-    cell, r, z, ok = _cells(points, mask, config)
+    cell, r, z, ok = materialize(_cells(points, mask, config), S)
     inf = jnp.float32(jnp.inf)
     zmin = jnp.full((S * B + 1,), inf).at[cell].min(jnp.where(ok, z, inf))
     is_low = ok & (z == zmin[cell])
@@ -308,13 +334,14 @@ def band_prototypes(points, mask, config: GroundConfig):
       int32 number of points averaged (0 = empty cell).
     """
     S, B = config.num_sectors, config.num_bins
-    cell, r, z, ok = _cells(points, mask, config)
+    # computed once: XLA:CPU would otherwise redo the binning inside each of the three scatters
+    cell, r, z, ok = materialize(_cells(points, mask, config), S)
     inf = jnp.float32(jnp.inf)
     zmin = jnp.full((S * B + 1,), inf).at[cell].min(jnp.where(ok, z, inf))
     low = ok & (z <= zmin[cell] + config.proto_band)
-    w = low.astype(jnp.float32)
-    upd = jnp.stack([r * w, z * w, w], axis=1)
-    sums = jnp.zeros((S * B + 1, 3), jnp.float32).at[cell].add(upd)[: S * B]
+    upd = jnp.stack([r, z, jnp.ones_like(r)], axis=1)
+    sums = jnp.zeros((S * B + 1, 3), jnp.float32).at[jnp.where(low, cell, S * B)].add(upd)
+    sums = sums[: S * B]
     cnt = sums[:, 2]
     safe = jnp.maximum(cnt, 1.0)
     pr = jnp.where(cnt > 0, sums[:, 0] / safe, 0.0).reshape(S, B)

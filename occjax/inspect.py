@@ -19,6 +19,7 @@ import json
 import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -27,7 +28,7 @@ import numpy as np
 from occjax.data.dataset import frame_objects, list_frames
 from occjax.data.kitti import load_frame
 from occjax.ground import GroundConfig, fit_ground, fit_ground_plane, ground_height
-from occjax.occlusion import OccludedObject, OcclusionConfig, occlude_scan
+from occjax.occlusion import OccludedObject, OcclusionConfig, occlude_scan_sized
 
 DEFAULT_GROUND = GroundConfig()
 DEFAULT_OCCLUSION = OcclusionConfig()
@@ -42,39 +43,69 @@ def padded_count(m: int) -> int:
     return max(m, 1) if m <= 4 else -(-m // 4) * 4
 
 
-def pad_points(points: np.ndarray, bucket: int = 32768) -> tuple[np.ndarray, np.ndarray]:
-    """(N, >=3) points -> ((N', 3) f32 zero-padded to a multiple of ``bucket``, (N',) bool mask),
-    so scans of different sizes share compiled shapes."""
+class PaddedScan(NamedTuple):
+    """A scan on the device, zero-padded to a bucketed length (``pad_scan``).
+
+    points: (N', C) f32 the scan's columns (x, y, z, reflectance), velodyne frame, m.
+    mask: (N',) bool the real rows.
+    """
+
+    points: jax.Array
+    mask: jax.Array
+
+
+def pad_scan(points: np.ndarray, bucket: int = 32768) -> PaddedScan:
+    """(N, C) points -> PaddedScan zero-padded to a multiple of ``bucket`` rows, so scans of
+    different sizes share compiled shapes. One contiguous copy and one transfer: the jitted
+    functions read columns 0-2 themselves."""
+    points = np.asarray(points, np.float32)
     n = len(points)
     size = max(bucket, -(-n // bucket) * bucket)
-    xyz = np.zeros((size, 3), np.float32)
-    xyz[:n] = points[:, :3]
-    return xyz, np.arange(size) < n
+    padded = _aligned_empty((size, points.shape[1]), np.float32)
+    padded[:n] = points
+    padded[n:] = 0.0
+    mask = _aligned_empty((size,), np.bool_)
+    mask[:n] = True
+    mask[n:] = False
+    return PaddedScan(jax.device_put(padded), jax.device_put(mask))
 
 
-def fit_frame_ground(points: np.ndarray, method: str = "gp",
-                     config: GroundConfig = DEFAULT_GROUND):
-    """The ground model of one scan (``'gp'`` polar model or ``'plane'`` RANSAC, key 0)."""
-    xyz, mask = pad_points(points)
+def _aligned_empty(shape, dtype, align: int = 64) -> np.ndarray:
+    """An uninitialised array whose data is ``align``-byte aligned: the CPU backend then uses the
+    host buffer as it is instead of copying it (a scan: 0.05 instead of ~0.4 ms)."""
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    buf = np.empty(nbytes + align, np.uint8)
+    offset = (-buf.ctypes.data) % align
+    return buf[offset: offset + nbytes].view(dtype).reshape(shape)
+
+
+def _scan(points) -> PaddedScan:
+    return points if isinstance(points, PaddedScan) else pad_scan(points)
+
+
+def fit_frame_ground(points, method: str = "gp", config: GroundConfig = DEFAULT_GROUND):
+    """The ground model of one scan ((N, >=3) points or a PaddedScan): ``'gp'`` polar model or
+    ``'plane'`` RANSAC (key 0)."""
+    scan = _scan(points)
     if method == "gp":
-        return fit_ground(jnp.asarray(xyz), jnp.asarray(mask), config)
+        return fit_ground(scan.points, scan.mask, config)
     if method == "plane":
-        return fit_ground_plane(jnp.asarray(xyz), jnp.asarray(mask), jax.random.key(0), config)
+        return fit_ground_plane(scan.points, scan.mask, jax.random.key(0), config)
     raise ValueError(f"ground method must be 'gp' or 'plane', got {method!r}")
 
 
-def occlude_frame(points: np.ndarray, boxes: np.ndarray, ground,
+def occlude_frame(points, boxes: np.ndarray, ground,
                   config: OcclusionConfig = DEFAULT_OCCLUSION) -> OccludedObject:
-    """occlude_scan of one frame with points and boxes (M, 7) padded (``pad_points``,
-    ``padded_count``); the result keeps the box padding (leading axis ``padded_count(M)``)."""
+    """occlude_scan_sized of one scan ((N, >=3) points or a PaddedScan) with its boxes (M, 7)
+    padded to ``padded_count(M)`` (masked); the result keeps the box padding, its slot count K
+    is sized to the frame."""
+    scan = _scan(points)
     m = len(boxes)
     size = padded_count(m)
     padded = np.zeros((size, 7), np.float32)
     padded[:m] = boxes
-    box_mask = np.arange(size) < m
-    xyz, mask = pad_points(points)
-    return occlude_scan(jnp.asarray(xyz), jnp.asarray(mask), jnp.asarray(padded),
-                        jnp.asarray(box_mask), ground, config)
+    padded_boxes, box_mask = jax.device_put((padded, np.arange(size) < m))
+    return occlude_scan_sized(scan.points, scan.mask, padded_boxes, box_mask, ground, config)
 
 
 def frame_records(root, frame_id: str, split: str = "training", *, ground_method: str = "gp",
@@ -89,8 +120,9 @@ def frame_records(root, frame_id: str, split: str = "training", *, ground_method
     records = []
     out = None
     if objects:
-        ground = fit_frame_ground(frame.points, ground_method)
-        out = jax.device_get(occlude_frame(frame.points, boxes, ground, config))
+        scan = pad_scan(frame.points)
+        ground = fit_frame_ground(scan, ground_method)
+        out = jax.device_get(occlude_frame(scan, boxes, ground, config))
         gz = np.asarray(ground_height(ground, jnp.asarray(boxes[:, :2])), np.float64)
         for i, obj in enumerate(objects):
             n_meas, n_obs, n_self = (

@@ -61,6 +61,7 @@ import jax
 import jax.numpy as jnp
 
 from occjax.ground import PlaneGround, PolarGround, sector_weights
+from occjax.xla_cpu import any_rows, cumsum, first_true, materialize, min_cols
 
 SOURCE_MEASURED, SOURCE_OBSTACLE, SOURCE_SELF = 0, 1, 2
 _BIG = 2**30  # "no step": larger than any step index
@@ -144,56 +145,6 @@ class OccludedObject(NamedTuple):
     n_dropped_steps: jax.Array
     n_dropped_points: jax.Array
     n_rays: jax.Array
-
-
-# ------------------------------------------------------------------------------------ helpers
-
-
-def _cumsum(x, axis: int = -1, block: int = 16):
-    """Inclusive cumulative sum of int32 ``x`` along ``axis`` (XLA:CPU's cumsum is slow).
-
-    Two levels: a short unrolled running sum inside blocks of ``block`` entries, then an
-    associative scan over the block totals. Same result as ``jnp.cumsum``.
-    """
-    x = jnp.moveaxis(jnp.asarray(x, jnp.int32), axis, -1)
-    n = x.shape[-1]
-    pad = (-n) % block
-    y = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, pad)])
-    y = y.reshape(*y.shape[:-1], -1, block)
-    cols = [y[..., 0]]
-    for i in range(1, block):
-        cols.append(cols[-1] + y[..., i])
-    inner = jnp.stack(cols, axis=-1)
-    tot = inner[..., -1]
-    outer = jax.lax.associative_scan(jnp.add, tot, axis=tot.ndim - 1) - tot
-    out = (inner + outer[..., None]).reshape(*x.shape[:-1], n + pad)[..., :n]
-    return jnp.moveaxis(out, -1, axis)
-
-
-def _materialize(tree, count):
-    """``tree`` itself, computed once and stored (``count``: any int32 >= 0 from the data).
-
-    XLA:CPU fuses a cheap-looking producer into each of its consumers, recomputing it (here up to
-    ~10 times for the slab/step arrays), and drops ``optimization_barrier`` before fusion. A
-    conditional is a fusion boundary; the predicate ``count >= 0`` always holds, but XLA can't
-    prove it, so the branch stays.
-    """
-    return jax.lax.cond(count >= 0, lambda t: t,
-                        lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), tree)
-
-
-def _first_true(flags, size: int):
-    """Indices of the first ``size`` True entries of flags (n,), in order.
-
-    Returns (idx (size,) int32 (0 past the end), valid (size,) bool, count () int32 of all True).
-    """
-    n = flags.shape[0]
-    rank = _cumsum(flags.astype(jnp.int32)) - 1
-    target = jnp.where(flags & (rank < size), rank, size)
-    idx = jnp.zeros((size,), jnp.int32).at[target].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
-    count = (rank[-1] + 1).astype(jnp.int32)
-    valid = jnp.arange(size) < count
-    return jnp.where(valid, idx, 0), valid, count
 
 
 class _Boxes(NamedTuple):
@@ -374,16 +325,6 @@ def _polar_pieces(ground: PolarGround, pad: int) -> _PolarPieces:
     return _PolarPieces(per, knots)
 
 
-def _min_cols(x):
-    """Minimum over the last axis by halving (XLA:CPU reduces short minor axes slowly)."""
-    while x.shape[-1] > 1:
-        n = x.shape[-1]
-        h = n // 2
-        m = jnp.minimum(x[..., :h], x[..., h: 2 * h])
-        x = jnp.concatenate([m, x[..., 2 * h:]], axis=-1) if n % 2 else m
-    return x[..., 0]
-
-
 def _polar_first_below(pieces: _PolarPieces, x, y, z, dist, step, start, width: int):
     """First below-ground step (C,) f32 (inf: none) over pieces ``start .. start + width - 1``."""
     num_sectors = pieces.table.shape[0]
@@ -400,7 +341,7 @@ def _polar_first_below(pieces: _PolarPieces, x, y, z, dist, step, start, width: 
     t_knots = jnp.where(kn == 0, 0.0, kn * inv_rho)
     k = _first_below_linear((z / dist)[:, None] - sl * rho[:, None], ic, t_knots[:, :-1],
                             t_knots[:, 1:], dist[:, None], step)
-    return _min_cols(k)
+    return min_cols(k)
 
 
 def _first_below_full(ground, x, y, z, dist, step):
@@ -445,11 +386,6 @@ def _cut(k_ground, dist, config: OcclusionConfig):
     return jnp.clip(jnp.minimum(k_ground - 1.0, k_range), 0.0, 2.0**30)
 
 
-def _any_rows(flags):
-    """(M, C) bool -> (C,) any over rows (a matrix product: XLA:CPU reduces major axes slowly)."""
-    return (jnp.ones((1, flags.shape[0]), jnp.float32) @ flags.astype(jnp.float32))[0] > 0
-
-
 def _pool_stops(ground, px, py, pz, pd, first, last, ok, config: OcclusionConfig):
     """Last valid step (C,) f32 of the pooled rays, and (M, C) bool: unresolved (overflow).
 
@@ -469,46 +405,166 @@ def _pool_stops(ground, px, py, pz, pd, first, last, ok, config: OcclusionConfig
     r_first = rho * (pd + step)
     start = jnp.searchsorted(pieces.knots[: n_pieces + 1], r_first, side="right") - 1
     start = jnp.clip(start, 0, n_pieces - 1).astype(jnp.int32)
-    k_win = _materialize(_polar_first_below(pieces, px, py, pz, pd, step, start, W), start[0])
+    k_win = materialize(_polar_first_below(pieces, px, py, pz, pd, step, start, W), start[0])
     r_end = pieces.knots[start + W]  # ranges the window covers: [.., r_end)
     beyond = ok & (first <= last) & (rho * (pd + last * step) >= r_end) & jnp.isinf(k_win)
-    long_any = _any_rows(beyond)
-    idx, long_ok, _ = _first_true(long_any, CL)
-    k_long = _first_below_full(ground, px[idx], py[idx], pz[idx], pd[idx], step)
-    k = k_win.at[jnp.where(long_ok, idx, first.shape[1])].set(k_long, mode="drop")
-    unresolved = long_any & (_cumsum(long_any.astype(jnp.int32)) > CL)
+    long_any = any_rows(beyond)
+
+    def solve_long(size):  # the first `size` long rays get all pieces
+        def solve(k_win):
+            idx, long_ok, _ = first_true(long_any, size)
+            k_long = _first_below_full(ground, px[idx], py[idx], pz[idx], pd[idx], step)
+            return k_win.at[jnp.where(long_ok, idx, first.shape[1])].set(k_long, mode="drop")
+        return solve
+
+    # few rays are long (far occluders): solve them at the smallest size that holds them all
+    sizes = sorted({min(s, CL) for s in (64, 512)} | {CL})
+    n_long = jnp.sum(long_any.astype(jnp.int32))
+    branch = jnp.searchsorted(jnp.asarray(sizes[:-1], jnp.int32), n_long, side="left")
+    k = jax.lax.switch(branch, [solve_long(s) for s in sizes], k_win)
+    unresolved = long_any & (cumsum(long_any.astype(jnp.int32)) > CL)
     return _cut(k, pd, config), beyond & unresolved[None, :]
+
+
+# ------------------------------------------------------------------------------------ rays
+
+
+class Candidates(NamedTuple):
+    """Which scan points cast a ray that can reach some box (stage 1 of ``occlude_scan``).
+
+    rank: (N,) int32 inclusive running count of candidate points (a point is a candidate where
+      its count rises); ``rank[-1]`` = all candidates.
+    n_candidates: () int32 candidate points (the scan-level pool needs this many slots).
+    """
+
+    rank: jax.Array
+    n_candidates: jax.Array
+
+
+class RayPool(NamedTuple):
+    """The candidate rays of a scan and, for every box, their in-box step ranges (stage 2).
+
+    rays: (C, 4) f32 pooled rays: the point P (x, y, z, m) and ``s / |OP|``; padding 0, 0, 0, 1.
+    inside: (M, C) bool P lies in the box (a measured point and a self-occluding ray).
+    first, last: (M, C) f32 first and last occluded step k inside the box, ground and range cut
+      applied (``first > last``: none).
+    n_lost: (M,) int32 rays of the box lost to the pool or long-ray capacity (overflow).
+    n_rays: (M,) int32 pooled rays of the box (P inside, or some step inside): its ray need.
+    n_steps: (M,) int32 in-box steps of the box after the per-ray cap ``max_steps_per_ray``:
+      its occluded-point need.
+    """
+
+    rays: jax.Array
+    inside: jax.Array
+    first: jax.Array
+    last: jax.Array
+    n_lost: jax.Array
+    n_rays: jax.Array
+    n_steps: jax.Array
+
+
+def _scan_arrays(scan_xyz, scan_mask, boxes, box_mask, config: OcclusionConfig):
+    """Coordinates, validity, boxes and their constants of the inputs of ``occlude_scan``."""
+    xyz = jnp.asarray(scan_xyz, jnp.float32)
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    n = x.shape[0]
+    boxes = jnp.asarray(boxes, jnp.float32).reshape(-1, 7)
+    m = boxes.shape[0]
+    valid = jnp.ones((n,), bool) if scan_mask is None else jnp.asarray(scan_mask, bool)
+    box_ok = jnp.ones((m,), bool) if box_mask is None else jnp.asarray(box_mask, bool)
+    box_ok = box_ok & jnp.all(boxes[:, 3:6] > 0, axis=1) & jnp.all(jnp.isfinite(boxes), axis=1)
+    r = jnp.sqrt(x * x + y * y)
+    dist = jnp.sqrt(r * r + z * z)
+    valid = valid & (dist >= config.min_point_distance) & jnp.isfinite(dist)
+    return x, y, z, r, dist, valid, box_ok
+
+
+def _coarse_rows(x, y, z, r, valid, boxes, box_ok):
+    """(M, N) bool: the conservative per-box candidate test ``_coarse`` of every valid point."""
+    col = jax.tree_util.tree_map(lambda v: v[:, None], _box_constants(boxes))
+    return _coarse(col, x, y, z, r) & valid & box_ok[:, None]
+
+
+def _candidates(scan_xyz, scan_mask, boxes, box_mask, config: OcclusionConfig) -> Candidates:
+    x, y, z, r, _, valid, box_ok = _scan_arrays(scan_xyz, scan_mask, boxes, box_mask, config)
+    coarse = _coarse_rows(x, y, z, r, valid, boxes, box_ok)
+    rank = cumsum(any_rows(coarse).astype(jnp.int32))
+    return Candidates(rank=rank, n_candidates=rank[-1])
+
+
+def _ray_pool(scan_xyz, scan_mask, boxes, box_mask, ground, cand: Candidates,
+              config: OcclusionConfig) -> RayPool:
+    x, y, z, r, dist, valid, box_ok = _scan_arrays(scan_xyz, scan_mask, boxes, box_mask, config)
+    n, C = x.shape[0], config.max_pool_rays
+    boxes = jnp.asarray(boxes, jnp.float32).reshape(-1, 7)
+    # compact the candidates into the pool, in scan order (see _first_true)
+    rank = cand.rank
+    is_cand = jnp.diff(rank, prepend=0) > 0
+    target = jnp.where(is_cand & (rank <= C), rank - 1, C)
+    pool_idx = jnp.zeros((C,), jnp.int32).at[target].set(jnp.arange(n, dtype=jnp.int32),
+                                                         mode="drop")
+    n_pool = jnp.minimum(cand.n_candidates, C)
+    pool_ok = jnp.arange(C) < n_pool
+    pool_idx = jnp.where(pool_ok, pool_idx, 0)
+
+    def lost_rays(_):  # only when the pool overflows: the candidates of each box beyond it
+        late = rank > C
+        coarse = _coarse_rows(x, y, z, r, valid, boxes, box_ok)
+        return jnp.sum(coarse & late, axis=1).astype(jnp.int32)
+
+    n_lost = jax.lax.cond(cand.n_candidates > C, lost_rays,
+                          lambda _: jnp.zeros(boxes.shape[:1], jnp.int32), None)
+    table = jnp.stack([x, y, z, config.step / jnp.where(valid, dist, 1.0)], axis=1)
+    pool = jnp.where(pool_ok[:, None], table[pool_idx], jnp.array([0.0, 0.0, 0.0, 1.0]))
+    px, py, pz, sod = pool[:, 0], pool[:, 1], pool[:, 2], pool[:, 3]
+    pd = config.step / sod
+    ok = pool_ok & box_ok[:, None]
+    col = jax.tree_util.tree_map(lambda v: v[:, None], _box_constants(boxes))
+    inside_p = _inside(col, px, py, pz) & ok  # (M, C)
+    first, last = _step_range(col, px, py, pz, sod)
+    last = jnp.where(ok, last, -1.0)
+    inside_p, first, last = materialize((inside_p, first, last), n_pool)
+    stop, unresolved = _pool_stops(ground, px, py, pz, pd, first, last, ok, config)
+    last = materialize(jnp.where(unresolved, -1.0, jnp.minimum(last, stop)), n_pool)
+    n_lost = n_lost + jnp.sum(unresolved, axis=1).astype(jnp.int32)
+    has_steps = first <= last
+    steps = jnp.where(has_steps, jnp.minimum(last - first + 1.0, config.max_steps_per_ray), 0.0)
+    return RayPool(
+        rays=pool, inside=inside_p, first=first, last=last, n_lost=n_lost,
+        n_rays=jnp.sum(inside_p | has_steps, axis=1).astype(jnp.int32),
+        n_steps=jnp.sum(steps.astype(jnp.int32), axis=1),
+    )
 
 
 # ------------------------------------------------------------------------------------ objects
 
 
-def _object(bx: _Boxes, pool, inside_p, first, last, n_lost, config: OcclusionConfig):
+def _object(pool, inside_p, first, last, n_lost, config: OcclusionConfig):
     """One object's OccludedObject from its rows of the pool.
 
-    Args: the box's constants (scalars); pool (C, 4) pooled rays (x, y, z, s / L); for this box
-    inside_p (C,) P in the box, first / last (C,) f32 in-box step range; n_lost pool overflow.
+    Args: pool (C, 4) pooled rays (x, y, z, s / L); for this box inside_p (C,) P in the box,
+    first / last (C,) f32 in-box step range; n_lost rays lost to the pool.
     """
     R, S, KO = config.max_rays_per_object, config.max_steps_per_ray, config.max_occluded_per_object
     has_steps = first <= last
-    idx, ray_ok, n_cand = _first_true(inside_p | has_steps, R)
+    idx, ray_ok, n_cand = first_true(inside_p | has_steps, R)
     count = jnp.where(has_steps, last - first + 1.0, 0.0)
     table = jnp.concatenate(
         [pool, jnp.stack([first, count, inside_p.astype(jnp.float32)], axis=1)], axis=1
     )  # (C, 7)
-    rays = _materialize(jnp.where(ray_ok[:, None], table[idx], 0.0), n_cand)  # (R, 7)
+    rays = materialize(jnp.where(ray_ok[:, None], table[idx], 0.0), n_cand)  # (R, 7)
     meas = (rays[:, 6] > 0) & ray_ok  # P in the box: a measured point, and a self ray
     count = rays[:, 5].astype(jnp.int32)
     kept = jnp.minimum(count, S)
 
     # pack the occluded points: slot j -> ray r with offset[r] <= j < offset[r] + kept[r]
-    end = _cumsum(kept)
+    end = cumsum(kept)
     offset = end - kept
     total = end[-1]
     marks = jnp.zeros((KO,), jnp.int32).at[offset].add(1, mode="drop")
-    ray = jnp.clip(_cumsum(marks) - 1, 0, R - 1)
+    ray = jnp.clip(cumsum(marks) - 1, 0, R - 1)
     info = jnp.concatenate([rays[:, :5], offset.astype(jnp.float32)[:, None]], axis=1)
-    per_slot = _materialize(info[ray], total)  # (KO, 6): x, y, z, s / L, first step, offset
+    per_slot = materialize(info[ray], total)  # (KO, 6): x, y, z, s / L, first step, offset
     j = jnp.arange(KO, dtype=jnp.int32)
     k = per_slot[:, 4] + (j.astype(jnp.float32) - per_slot[:, 5])
     lam = _lam(k, per_slot[:, 3])
@@ -541,13 +597,54 @@ def _object(bx: _Boxes, pool, inside_p, first, last, n_lost, config: OcclusionCo
     )
 
 
+def _objects(pool: RayPool, config: OcclusionConfig) -> OccludedObject:
+    one = functools.partial(_object, config=config)
+    return jax.vmap(one, in_axes=(None, 0, 0, 0, 0))(
+        pool.rays, pool.inside, pool.first, pool.last, pool.n_lost
+    )
+
+
 # ------------------------------------------------------------------------------------ public
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def candidate_rays(scan_xyz, scan_mask, boxes, box_mask,
+                   config: OcclusionConfig = OcclusionConfig()) -> Candidates:
+    """Stage 1 of ``occlude_scan``: which points cast a ray that can reach some box.
+
+    A cheap conservative test per (box, point): P's azimuth lies in the wedge of the box footprint
+    seen from the sensor, P is no farther than the footprint, and the ray's height over the
+    footprint's distances meets the box's height range. Arguments as ``occlude_scan``; the
+    ground plays no part. ``n_candidates`` is the pool size ``ray_pool`` needs.
+    """
+    return _candidates(scan_xyz, scan_mask, boxes, box_mask, config)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def ray_pool(scan_xyz, scan_mask, boxes, box_mask, ground, candidates: Candidates,
+             config: OcclusionConfig = OcclusionConfig()) -> RayPool:
+    """Stage 2 of ``occlude_scan``: the first ``max_pool_rays`` candidates and, per box, their
+    exact in-box step ranges cut at the ground (``candidates`` from ``candidate_rays`` on the
+    same inputs). The pool's ``n_rays`` and ``n_steps`` are the per-object capacities
+    ``occluded_points`` needs."""
+    return _ray_pool(scan_xyz, scan_mask, boxes, box_mask, ground, candidates, config)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def occluded_points(pool: RayPool, config: OcclusionConfig = OcclusionConfig()) -> OccludedObject:
+    """Stage 3 of ``occlude_scan``: every box's measured and occluded points from its rows of
+    the pool, in ``max_rays_per_object`` + ``max_occluded_per_object`` slots (leading axis M)."""
+    return _objects(pool, config)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
 def occlude_scan(scan_xyz, scan_mask, boxes, box_mask, ground,
                  config: OcclusionConfig = OcclusionConfig()) -> OccludedObject:
     """Measured and occluded points of every box of one scan.
+
+    The three stages ``candidate_rays`` -> ``ray_pool`` -> ``occluded_points`` in one pure,
+    fixed-shape function (every capacity from ``config``). ``occlude_scan_sized`` runs the same
+    stages with capacities sized to the scan.
 
     Args:
       scan_xyz: (N, >=3) scan points, velodyne frame, m (columns beyond 3 are ignored).
@@ -559,42 +656,9 @@ def occlude_scan(scan_xyz, scan_mask, boxes, box_mask, ground,
     Returns:
       OccludedObject whose fields have a leading axis M (see the module docstring for the layout).
     """
-    xyz = jnp.asarray(scan_xyz, jnp.float32)
-    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    n = x.shape[0]
-    boxes = jnp.asarray(boxes, jnp.float32).reshape(-1, 7)
-    m = boxes.shape[0]
-    valid = jnp.ones((n,), bool) if scan_mask is None else jnp.asarray(scan_mask, bool)
-    box_ok = jnp.ones((m,), bool) if box_mask is None else jnp.asarray(box_mask, bool)
-    box_ok = box_ok & jnp.all(boxes[:, 3:6] > 0, axis=1) & jnp.all(jnp.isfinite(boxes), axis=1)
-    r = jnp.sqrt(x * x + y * y)
-    dist = jnp.sqrt(r * r + z * z)
-    valid = valid & (dist >= config.min_point_distance) & jnp.isfinite(dist)
-
-    bx = _box_constants(boxes)
-    col = jax.tree_util.tree_map(lambda v: v[:, None], bx)
-    coarse = _coarse(col, x, y, z, r) & valid & box_ok[:, None]  # (M, N)
-    # (XLA:CPU reduces slowly over a major axis; a matrix product does it fast)
-    hits = (jnp.ones((1, m), jnp.float32) @ coarse.astype(jnp.float32))[0]
-    any_cand = hits > 0
-    C = config.max_pool_rays
-    pool_idx, pool_ok, n_pool = _first_true(any_cand, C)
-    late = _cumsum(any_cand.astype(jnp.int32)) > C
-    n_lost = jnp.sum(coarse & late, axis=1).astype(jnp.int32)  # (M,)
-    table = jnp.stack([x, y, z, config.step / jnp.where(valid, dist, 1.0)], axis=1)
-    pool = jnp.where(pool_ok[:, None], table[pool_idx], jnp.array([0.0, 0.0, 0.0, 1.0]))
-    px, py, pz, sod = pool[:, 0], pool[:, 1], pool[:, 2], pool[:, 3]
-    pd = config.step / sod
-    ok = pool_ok & box_ok[:, None]
-    inside_p = _inside(col, px, py, pz) & ok  # (M, C)
-    first, last = _step_range(col, px, py, pz, sod)
-    last = jnp.where(ok, last, -1.0)
-    inside_p, first, last = _materialize((inside_p, first, last), n_pool)
-    stop, unresolved = _pool_stops(ground, px, py, pz, pd, first, last, ok, config)
-    last = _materialize(jnp.where(unresolved, -1.0, jnp.minimum(last, stop)), n_pool)
-    n_lost = n_lost + jnp.sum(unresolved, axis=1).astype(jnp.int32)
-    one = functools.partial(_object, config=config)
-    return jax.vmap(one, in_axes=(0, None, 0, 0, 0, 0))(bx, pool, inside_p, first, last, n_lost)
+    cand = _candidates(scan_xyz, scan_mask, boxes, box_mask, config)
+    pool = _ray_pool(scan_xyz, scan_mask, boxes, box_mask, ground, cand, config)
+    return _objects(pool, config)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -608,3 +672,47 @@ def occlude_object(scan_xyz, scan_mask, box, ground,
     """
     out = occlude_scan(scan_xyz, scan_mask, jnp.asarray(box)[None], None, ground, config)
     return jax.tree_util.tree_map(lambda v: v[0], out)
+
+
+def _capacity(need: int, floor: int, cap: int) -> int:
+    """The smallest power of two >= need (at least ``floor``), at most ``cap``."""
+    return min(cap, max(floor, 1 << max(0, int(need) - 1).bit_length()))
+
+
+def sized_config(config: OcclusionConfig, *, n_candidates=None, pool: RayPool | None = None,
+                 min_pool_rays: int = 1024, min_rays: int = 256,
+                 min_occluded: int = 1024) -> OcclusionConfig:
+    """``config`` with capacities cut to what one scan needs (powers of two; host-side).
+
+    ``n_candidates`` (from ``Candidates``) sizes ``max_pool_rays``; ``pool`` (a ``RayPool``) sizes
+    ``max_rays_per_object`` and ``max_occluded_per_object`` by its largest box. The capacities of
+    ``config`` stay the upper bounds (a need beyond them overflows, counted as ever); powers of two
+    keep the number of compiled shapes small.
+    """
+    changes = {}
+    if n_candidates is not None:
+        changes["max_pool_rays"] = _capacity(int(n_candidates), min_pool_rays,
+                                             config.max_pool_rays)
+    if pool is not None:
+        n_rays, n_steps = jax.device_get((jnp.max(pool.n_rays), jnp.max(pool.n_steps)))
+        changes["max_rays_per_object"] = _capacity(n_rays, min_rays, config.max_rays_per_object)
+        changes["max_occluded_per_object"] = _capacity(n_steps, min_occluded,
+                                                       config.max_occluded_per_object)
+    return dataclasses.replace(config, **changes)
+
+
+def occlude_scan_sized(scan_xyz, scan_mask, boxes, box_mask, ground,
+                       config: OcclusionConfig = OcclusionConfig()) -> OccludedObject:
+    """``occlude_scan`` with the capacities of each stage sized to this scan (host-side).
+
+    The stages run as three jitted calls; between them the host reads the scan's needs (two
+    scalars) and picks capacities with ``sized_config`` (powers of two, bounded by ``config``),
+    so a scan with small objects costs little while the bounds stay generous. The counts and
+    points are those of ``occlude_scan`` with ``config``; only the number of (masked) slots
+    ``K`` of the result differs. Not jit-able itself (it reads the needs); use ``occlude_scan``
+    inside a jitted pipeline.
+    """
+    cand = candidate_rays(scan_xyz, scan_mask, boxes, box_mask, config)
+    pool_config = sized_config(config, n_candidates=jax.device_get(cand.n_candidates))
+    pool = ray_pool(scan_xyz, scan_mask, boxes, box_mask, ground, cand, pool_config)
+    return occluded_points(pool, sized_config(pool_config, pool=pool))

@@ -298,3 +298,21 @@ def test_semantic_kitti_ground_f1(semantic_kitti_scan):
     rec = tp / (truth & keep).sum()
     f1 = 2 * prec * rec / (prec + rec)
     assert f1 >= 0.96, f"F1 {f1:.4f} (precision {prec:.4f}, recall {rec:.4f})"
+
+
+def test_fast_atan2_matches_numpy_everywhere():
+    """The binning's atan2 (octant reduction + polynomial) within 4e-7 rad of float64 NumPy (a
+    float32 ulp at pi is 2.4e-7) on a dense circle, the axes, the diagonals and a wide range of
+    radii; at the origin (no direction; never binned) it gives 0."""
+    ang = np.linspace(-np.pi, np.pi, 200_001)
+    rad = np.geomspace(1e-3, 1e3, 200_001)
+    x = np.concatenate([rad * np.cos(ang), [0.0, -0.0, 1.0, -1.0, 0.0, 1.0, -1.0, -1.0, 1.0]])
+    y = np.concatenate([rad * np.sin(ang), [1.0, 1.0, 0.0, 0.0, -1.0, 1.0, 1.0, -1.0, -1.0]])
+    x32, y32 = x.astype(np.float32), y.astype(np.float32)
+    got = np.asarray(jax.jit(ground.fast_atan2)(y32, x32), np.float64)
+    ref = np.arctan2(y32.astype(np.float64), x32.astype(np.float64))
+    err = np.abs(got - ref)
+    err = np.minimum(err, 2 * np.pi - err)  # +pi and -pi are the same direction
+    assert err.max() < 4e-7
+    assert np.all(np.abs(got) <= np.float32(np.pi))
+    assert float(ground.fast_atan2(jnp.float32(0.0), jnp.float32(-0.0))) == 0.0

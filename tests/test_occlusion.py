@@ -13,6 +13,8 @@ flaky.
 
 from __future__ import annotations
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -22,7 +24,7 @@ import pytest
 from occjax.data.boxes import labels_to_boxes, points_in_boxes
 from occjax.data.kitti import load_frame
 from occjax.ground import PlaneGround, ground_height
-from occjax.inspect import fit_frame_ground, occlude_frame
+from occjax.inspect import fit_frame_ground, occlude_frame, pad_scan
 from occjax.occlusion import (
     SOURCE_OBSTACLE,
     SOURCE_SELF,
@@ -30,6 +32,7 @@ from occjax.occlusion import (
     occlude_object,
     occlude_scan,
     ray_stops,
+    sized_config,
 )
 from occjax.sampling import sample_points
 
@@ -95,6 +98,12 @@ def occluded_block(out, m=None):
     mask = np.asarray(out.mask if m is None else out.mask[m])
     occ = mask & (pts[:, 3] == 1)
     return pts[occ, :3], src[occ]
+
+
+def measured_block(out, m):
+    """(n, 3) the valid measured points of object m."""
+    keep = np.asarray(out.mask[m]) & (np.asarray(out.source[m]) == 0)
+    return np.asarray(out.points[m])[keep, :3]
 
 
 def close(a, b):
@@ -194,6 +203,54 @@ def test_ray_stops_match_marching(real):
         ref[alive] = k
     assert np.mean(stops == ref) > 0.998
     assert np.all(np.abs(stops - ref) <= 1)
+
+
+def test_sized_capacities_equal_fixed_capacities(real):
+    """occlude_frame sizes the capacities to the frame (occlude_scan_sized); the fixed default
+    capacities of occlude_scan give the same counts and the same occluded points."""
+    for frame, boxes, ground, res, _, _ in real.values():
+        scan = pad_scan(frame.points)
+        fixed = jax.device_get(occlude_scan(scan.points, scan.mask, boxes, None, ground, CFG))
+        m = len(boxes)
+        assert res.points.shape[1] < fixed.points.shape[1]  # the point of sizing
+        for name in ("n_measured", "n_obstacle", "n_self", "n_overflow", "n_rays"):
+            np.testing.assert_array_equal(getattr(res, name)[:m], getattr(fixed, name), name)
+        for i in range(m):
+            q_sized, s_sized = occluded_block(res, i)
+            q_fixed, s_fixed = occluded_block(fixed, i)
+            np.testing.assert_allclose(q_sized, q_fixed, atol=1e-5)
+            np.testing.assert_array_equal(s_sized, s_fixed)
+            np.testing.assert_array_equal(measured_block(res, i), measured_block(fixed, i))
+
+
+def test_sized_config_powers_of_two_within_bounds():
+    cfg = OcclusionConfig(max_pool_rays=5000, max_rays_per_object=3000,
+                          max_occluded_per_object=70000)
+    assert sized_config(cfg, n_candidates=3).max_pool_rays == 1024  # the floor
+    assert sized_config(cfg, n_candidates=1025).max_pool_rays == 2048
+    assert sized_config(cfg, n_candidates=4096).max_pool_rays == 4096
+    assert sized_config(cfg, n_candidates=4097).max_pool_rays == 5000  # the bound
+    assert sized_config(cfg, n_candidates=9999).max_pool_rays == 5000  # overflows, counted
+    assert sized_config(cfg) == cfg
+
+
+def test_long_rays_pool_sizes_and_overflow(real):
+    """Rays whose in-box steps lie beyond the ground window get every ground piece, in a pool
+    solved at the smallest of three sizes that holds them. On frame 10 the default window leaves
+    144 such rays (middle size), a 2-piece window 1450 (the full pool): the counts must not
+    change; a pool too small for them counts the unresolved rays as overflow."""
+    frame, boxes, ground, res, _, _ = real["000010"]
+    scan = pad_scan(frame.points)
+    m = len(boxes)
+    for window, long_rays in ((8, 2048), (2, 2048), (1, 4096)):
+        cfg = dataclasses.replace(CFG, ground_window=window, max_long_rays=long_rays)
+        out = jax.device_get(occlude_scan(scan.points, scan.mask, boxes, None, ground, cfg))
+        for name in ("n_measured", "n_obstacle", "n_self", "n_overflow"):
+            np.testing.assert_array_equal(getattr(out, name), getattr(res, name)[:m], name)
+    cfg = dataclasses.replace(CFG, ground_window=2, max_long_rays=1024)
+    out = jax.device_get(occlude_scan(scan.points, scan.mask, boxes, None, ground, cfg))
+    assert int(out.n_dropped_rays.sum()) > 0 and int(out.n_overflow.sum()) > 0
+    assert np.all(out.n_obstacle + out.n_self <= res.n_obstacle[:m] + res.n_self[:m])
 
 
 # ----------------------------------------------------------------------------- small scenes

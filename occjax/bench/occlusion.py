@@ -26,7 +26,7 @@ import numpy as np
 from occjax.data.dataset import frame_objects, list_frames
 from occjax.data.kitti import load_frame
 from occjax.ground import PolarGround
-from occjax.inspect import fit_frame_ground, occlude_frame
+from occjax.inspect import fit_frame_ground, occlude_frame, pad_scan
 from occjax.occlusion import OcclusionConfig
 
 REPO = Path(__file__).resolve().parents[2]
@@ -109,11 +109,14 @@ def default_root() -> Path:
 
 
 def _jax_frame(points, boxes, config):
-    """(ground, OccludedObject, seconds in the ground fit, seconds in the occlusion)."""
+    """(ground, OccludedObject, seconds in padding + transfer + ground fit, in the occlusion).
+
+    The scan is padded and put on the device once for both (``pad_scan``)."""
     t0 = time.perf_counter()
-    ground = jax.block_until_ready(fit_frame_ground(points))
+    scan = pad_scan(points)
+    ground = jax.block_until_ready(fit_frame_ground(scan))
     t1 = time.perf_counter()
-    out = jax.block_until_ready(occlude_frame(points, boxes, ground, config))
+    out = jax.block_until_ready(occlude_frame(scan, boxes, ground, config))
     return ground, out, t1 - t0, time.perf_counter() - t1
 
 

@@ -1,0 +1,72 @@
+"""Array primitives that XLA:CPU compiles slowly in their plain form, rewritten to be fast.
+
+Used by the ground and occlusion kernels; each gives exactly the result of the plain form
+(tests/test_xla_cpu.py checks them against NumPy).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def cumsum(x, axis: int = -1, block: int = 16):
+    """Inclusive cumulative sum of int32 ``x`` along ``axis`` (XLA:CPU's cumsum is slow).
+
+    Two levels: a short unrolled running sum inside blocks of ``block`` entries, then an
+    associative scan over the block totals. Same result as ``jnp.cumsum``.
+    """
+    x = jnp.moveaxis(jnp.asarray(x, jnp.int32), axis, -1)
+    n = x.shape[-1]
+    pad = (-n) % block
+    y = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, pad)])
+    y = y.reshape(*y.shape[:-1], -1, block)
+    cols = [y[..., 0]]
+    for i in range(1, block):
+        cols.append(cols[-1] + y[..., i])
+    inner = jnp.stack(cols, axis=-1)
+    tot = inner[..., -1]
+    outer = jax.lax.associative_scan(jnp.add, tot, axis=tot.ndim - 1) - tot
+    out = (inner + outer[..., None]).reshape(*x.shape[:-1], n + pad)[..., :n]
+    return jnp.moveaxis(out, -1, axis)
+
+
+def materialize(tree, count):
+    """``tree`` itself, computed once and stored (``count``: any int32 >= 0 from the data).
+
+    XLA:CPU fuses a cheap-looking producer into each of its consumers, recomputing it (here up to
+    ~10 times for the slab/step arrays), and drops ``optimization_barrier`` before fusion. A
+    conditional is a fusion boundary; the predicate ``count >= 0`` always holds, but XLA can't
+    prove it, so the branch stays.
+    """
+    return jax.lax.cond(count >= 0, lambda t: t,
+                        lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), tree)
+
+
+def first_true(flags, size: int):
+    """Indices of the first ``size`` True entries of flags (n,), in order.
+
+    Returns (idx (size,) int32 (0 past the end), valid (size,) bool, count () int32 of all True).
+    """
+    n = flags.shape[0]
+    rank = cumsum(flags.astype(jnp.int32)) - 1
+    target = jnp.where(flags & (rank < size), rank, size)
+    idx = jnp.zeros((size,), jnp.int32).at[target].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
+    count = (rank[-1] + 1).astype(jnp.int32)
+    valid = jnp.arange(size) < count
+    return jnp.where(valid, idx, 0), valid, count
+
+
+def min_cols(x):
+    """Minimum over the last axis by halving (XLA:CPU reduces short minor axes slowly)."""
+    while x.shape[-1] > 1:
+        n = x.shape[-1]
+        h = n // 2
+        m = jnp.minimum(x[..., :h], x[..., h: 2 * h])
+        x = jnp.concatenate([m, x[..., 2 * h:]], axis=-1) if n % 2 else m
+    return x[..., 0]
+
+
+def any_rows(flags):
+    """(M, C) bool -> (C,) any over rows (a matrix product: XLA:CPU reduces major axes slowly)."""
+    return (jnp.ones((1, flags.shape[0]), jnp.float32) @ flags.astype(jnp.float32))[0] > 0
