@@ -8,8 +8,14 @@ beyond ``config.max_range``; that step and all later ones are dropped. An object
 
 * its measured points: the scan points inside the box (``o = 0``, source 0);
 * with ``o = 1``, the occluded points inside the box, from two sources: *obstacle* rays (source 1,
-  the ray's point P lies outside the box: something in front hides part of the object) and
-  *self* rays (source 2, P lies inside the box: the object's visible surface hides its interior).
+  the ray's point P lies away from the box: something in front hides part of the object) and
+  *self* rays (source 2, P lies in the box grown by ``config.self_margin`` on every side: the
+  object's visible surface hides its interior). The margin (0.2 m, as PointRCNN treats points
+  that near a KITTI box as ambiguous) is there because tight labels and range noise leave part
+  of an object's own surface just outside its box; on the real frames of the test data nearly
+  all the "obstacle" occlusion of fully visible objects came from such rays with no margin.
+  ``self_margin = 0`` is the paper's literal split. The margin only moves points between the two
+  sources: which points are occluded, and the measured points (no margin), do not depend on it.
 
 "Inside a box" is the predicate of :func:`occjax.data.boxes.points_in_boxes` (faces included,
 no margin), evaluated in float32 on the generated point.
@@ -84,6 +90,8 @@ class OcclusionConfig:
       ground_window: ground pieces (range bins) solved per pooled ray from its first step.
       max_long_rays: capacity of the second pool of rays whose in-box steps lie beyond the window
         (with no below-ground step in it); they get all pieces.
+      self_margin: a ray whose point lies within this distance (m) of the box, on every side,
+        self-occludes (source 2) rather than counting as an obstacle (source 1).
 
     The default capacities were sized on the 20 real KITTI training frames of the test data, with
     headroom: largest scan pool 13.6k rays (frame 19), largest object a truck at 6.6 m with 7.7k
@@ -102,12 +110,15 @@ class OcclusionConfig:
     max_occluded_per_object: int = 65536
     ground_window: int = 8
     max_long_rays: int = 2048
+    self_margin: float = 0.2
 
     def __post_init__(self):
         if not self.step > 0:
             raise ValueError(f"OcclusionConfig.step must be > 0 m, got {self.step}")
         if not self.max_range > 0:
             raise ValueError(f"OcclusionConfig.max_range must be > 0 m, got {self.max_range}")
+        if not self.self_margin >= 0:
+            raise ValueError(f"OcclusionConfig.self_margin must be >= 0 m, got {self.self_margin}")
         for name in ("max_pool_rays", "max_rays_per_object", "max_steps_per_ray",
                      "max_occluded_per_object", "ground_window", "max_long_rays"):
             if int(getattr(self, name)) < 1:
@@ -209,12 +220,14 @@ def _box_constants(boxes) -> _Boxes:
     )
 
 
-def _inside(bx: _Boxes, x, y, z):
-    """Point in box (faces included): the predicate of points_in_boxes, in f32. Broadcasts."""
+def _inside(bx: _Boxes, x, y, z, margin: float = 0.0):
+    """Point in box (faces included), each side grown by ``margin`` m: the predicate of
+    points_in_boxes, in f32. Broadcasts."""
     rx, ry, rz = x - bx.cx, y - bx.cy, z - bx.cz
     u = bx.c * rx + bx.s * ry
     v = -bx.s * rx + bx.c * ry
-    return (jnp.abs(u) <= bx.hl) & (jnp.abs(v) <= bx.hw) & (jnp.abs(rz) <= bx.hh)
+    return ((jnp.abs(u) <= bx.hl + margin) & (jnp.abs(v) <= bx.hw + margin)
+            & (jnp.abs(rz) <= bx.hh + margin))
 
 
 def _coarse(bx: _Boxes, x, y, z, r):
@@ -445,7 +458,8 @@ class RayPool(NamedTuple):
     """The candidate rays of a scan and, for every box, their in-box step ranges (stage 2).
 
     rays: (C, 4) f32 pooled rays: the point P (x, y, z, m) and ``s / |OP|``; padding 0, 0, 0, 1.
-    inside: (M, C) bool P lies in the box (a measured point and a self-occluding ray).
+    inside: (M, C) bool P lies in the box (a measured point).
+    near: (M, C) bool P lies in the box grown by ``self_margin`` (a self-occluding ray).
     first, last: (M, C) f32 first and last occluded step k inside the box, ground and range cut
       applied (``first > last``: none).
     n_lost: (M,) int32 rays of the box lost to the pool or long-ray capacity (overflow).
@@ -456,6 +470,7 @@ class RayPool(NamedTuple):
 
     rays: jax.Array
     inside: jax.Array
+    near: jax.Array
     first: jax.Array
     last: jax.Array
     n_lost: jax.Array
@@ -521,16 +536,17 @@ def _ray_pool(scan_xyz, scan_mask, boxes, box_mask, ground, cand: Candidates,
     ok = pool_ok & box_ok[:, None]
     col = jax.tree_util.tree_map(lambda v: v[:, None], _box_constants(boxes))
     inside_p = _inside(col, px, py, pz) & ok  # (M, C)
+    near_p = (_inside(col, px, py, pz, config.self_margin) & ok) | inside_p
     first, last = _step_range(col, px, py, pz, sod)
     last = jnp.where(ok, last, -1.0)
-    inside_p, first, last = materialize((inside_p, first, last), n_pool)
+    inside_p, near_p, first, last = materialize((inside_p, near_p, first, last), n_pool)
     stop, unresolved = _pool_stops(ground, px, py, pz, pd, first, last, ok, config)
     last = materialize(jnp.where(unresolved, -1.0, jnp.minimum(last, stop)), n_pool)
     n_lost = n_lost + jnp.sum(unresolved, axis=1).astype(jnp.int32)
     has_steps = first <= last
     steps = jnp.where(has_steps, jnp.minimum(last - first + 1.0, config.max_steps_per_ray), 0.0)
     return RayPool(
-        rays=pool, inside=inside_p, first=first, last=last, n_lost=n_lost,
+        rays=pool, inside=inside_p, near=near_p, first=first, last=last, n_lost=n_lost,
         n_rays=jnp.sum(inside_p | has_steps, axis=1).astype(jnp.int32),
         n_steps=jnp.sum(steps.astype(jnp.int32), axis=1),
     )
@@ -539,21 +555,24 @@ def _ray_pool(scan_xyz, scan_mask, boxes, box_mask, ground, cand: Candidates,
 # ------------------------------------------------------------------------------------ objects
 
 
-def _object(pool, inside_p, first, last, n_lost, config: OcclusionConfig):
+def _object(pool, inside_p, near_p, first, last, n_lost, config: OcclusionConfig):
     """One object's OccludedObject from its rows of the pool.
 
     Args: pool (C, 4) pooled rays (x, y, z, s / L); for this box inside_p (C,) P in the box,
-    first / last (C,) f32 in-box step range; n_lost rays lost to the pool.
+    near_p (C,) P in the grown box (a self ray), first / last (C,) f32 in-box step range;
+    n_lost rays lost to the pool.
     """
     R, S, KO = config.max_rays_per_object, config.max_steps_per_ray, config.max_occluded_per_object
     has_steps = first <= last
     idx, ray_ok, n_cand = first_true(inside_p | has_steps, R)
     count = jnp.where(has_steps, last - first + 1.0, 0.0)
     table = jnp.concatenate(
-        [pool, jnp.stack([first, count, inside_p.astype(jnp.float32)], axis=1)], axis=1
-    )  # (C, 7)
-    rays = materialize(jnp.where(ray_ok[:, None], table[idx], 0.0), n_cand)  # (R, 7)
-    meas = (rays[:, 6] > 0) & ray_ok  # P in the box: a measured point, and a self ray
+        [pool, jnp.stack([first, count, inside_p.astype(jnp.float32),
+                          near_p.astype(jnp.float32)], axis=1)], axis=1
+    )  # (C, 8)
+    rays = materialize(jnp.where(ray_ok[:, None], table[idx], 0.0), n_cand)  # (R, 8)
+    meas = (rays[:, 6] > 0) & ray_ok  # P in the box: a measured point
+    self_ray = (rays[:, 7] > 0) & ray_ok  # P in the grown box: its occluded points are self
     count = rays[:, 5].astype(jnp.int32)
     kept = jnp.minimum(count, S)
 
@@ -570,13 +589,13 @@ def _object(pool, inside_p, first, last, n_lost, config: OcclusionConfig):
     lam = _lam(k, per_slot[:, 3])
     occ_ok = j < total
     occ_pts = jnp.where(occ_ok[:, None], per_slot[:, :3] * lam[:, None], 0.0)
-    occ_self = meas[ray]
+    occ_self = self_ray[ray]
     occ_src = jnp.where(occ_ok, jnp.where(occ_self, SOURCE_SELF, SOURCE_OBSTACLE), 0)
 
     meas_pts = jnp.where(meas[:, None], rays[:, :3], 0.0)
     in_cap = jnp.clip(KO - offset, 0, kept)  # of each ray's points, those within the capacity
-    n_self = jnp.sum(jnp.where(meas, in_cap, 0))
-    n_obstacle = jnp.sum(jnp.where(meas, 0, in_cap))
+    n_self = jnp.sum(jnp.where(self_ray, in_cap, 0))
+    n_obstacle = jnp.sum(jnp.where(self_ray, 0, in_cap))
     dropped_rays = jnp.maximum(n_cand - R, 0) + n_lost
     dropped_steps = jnp.sum(count - kept)
     dropped_points = jnp.maximum(total - KO, 0)
@@ -599,8 +618,8 @@ def _object(pool, inside_p, first, last, n_lost, config: OcclusionConfig):
 
 def _objects(pool: RayPool, config: OcclusionConfig) -> OccludedObject:
     one = functools.partial(_object, config=config)
-    return jax.vmap(one, in_axes=(None, 0, 0, 0, 0))(
-        pool.rays, pool.inside, pool.first, pool.last, pool.n_lost
+    return jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0))(
+        pool.rays, pool.inside, pool.near, pool.first, pool.last, pool.n_lost
     )
 
 

@@ -64,12 +64,14 @@ def np_ground(model, xy):
     return (1 - w) * along(s0) + w * along(s1)
 
 
-def march(points, boxes, ground, step=0.3, max_range=120.0):
-    """Literal reference. Returns (measured (M,), per box list of (idx, k, x, y, z, self))."""
+def march(points, boxes, ground, step=0.3, max_range=120.0, self_margin=0.2):
+    """Literal reference. Returns (measured (M,), per box list of (idx, k, x, y, z, self));
+    ``self``: the ray's point lies in the box grown by ``self_margin`` on every side."""
     p = np.asarray(points, np.float64)[:, :3]
     boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
     dist = np.linalg.norm(p, axis=1)
-    inside0 = points_in_boxes(p, boxes)
+    measured = points_in_boxes(p, boxes).sum(axis=1)
+    inside0 = points_in_boxes(p, boxes, margin=self_margin)
     found = [[] for _ in boxes]
     alive = np.nonzero(dist >= 1e-3)[0]
     k = 1
@@ -88,7 +90,7 @@ def march(points, boxes, ground, step=0.3, max_range=120.0):
                     [idx, np.full(len(idx), k), q[sel], inside0[m, idx]]))
         k += 1
     found = [np.concatenate(f) if f else np.zeros((0, 6)) for f in found]
-    return inside0.sum(axis=1), found
+    return measured, found
 
 
 def occluded_block(out, m=None):
@@ -221,6 +223,27 @@ def test_sized_capacities_equal_fixed_capacities(real):
             np.testing.assert_allclose(q_sized, q_fixed, atol=1e-5)
             np.testing.assert_array_equal(s_sized, s_fixed)
             np.testing.assert_array_equal(measured_block(res, i), measured_block(fixed, i))
+
+
+def test_self_margin_only_moves_points_between_sources(real):
+    """self_margin = 0 is the paper's literal split (self: the ray's point lies in the box),
+    checked against the reference; any margin keeps the measured points and the occluded total,
+    and a ray whose point lies within the margin outside the box turns obstacle into self."""
+    frame, boxes, ground, res, _, _ = real["000010"]
+    scan = pad_scan(frame.points)
+    literal = dataclasses.replace(CFG, self_margin=0.0)
+    out = jax.device_get(occlude_scan(scan.points, scan.mask, boxes, None, ground, literal))
+    meas, found = march(frame.points, boxes, ground, self_margin=0.0)
+    m = len(boxes)
+    np.testing.assert_array_equal(out.n_measured, meas)
+    for i in range(m):
+        assert close(out.n_obstacle[i], (found[i][:, 5] == 0).sum()), i
+        assert close(out.n_self[i], (found[i][:, 5] == 1).sum()), i
+    np.testing.assert_array_equal(out.n_measured, res.n_measured[:m])
+    np.testing.assert_array_equal(out.n_obstacle + out.n_self,
+                                  res.n_obstacle[:m] + res.n_self[:m])
+    assert np.all(res.n_self[:m] >= out.n_self)
+    assert int(res.n_self[:m].sum() - out.n_self.sum()) > 100  # the margin matters here
 
 
 def test_sized_config_powers_of_two_within_bounds():

@@ -56,25 +56,28 @@ def reference_ground_height(model, xy: np.ndarray) -> np.ndarray:
     )
 
 
-def _in_boxes(q: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+def _in_boxes(q: np.ndarray, boxes: np.ndarray, margin: float = 0.0) -> np.ndarray:
     rel = q[None, :, :] - boxes[:, None, :3]
     c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
     u = c * rel[..., 0] + s * rel[..., 1]
     v = -s * rel[..., 0] + c * rel[..., 1]
-    return ((np.abs(u) <= boxes[:, 3, None] / 2) & (np.abs(v) <= boxes[:, 4, None] / 2)
-            & (np.abs(rel[..., 2]) <= boxes[:, 5, None] / 2))
+    return ((np.abs(u) <= boxes[:, 3, None] / 2 + margin)
+            & (np.abs(v) <= boxes[:, 4, None] / 2 + margin)
+            & (np.abs(rel[..., 2]) <= boxes[:, 5, None] / 2 + margin))
 
 
 def reference_counts(points: np.ndarray, boxes: np.ndarray, ground,
                      config: OcclusionConfig | None = None) -> np.ndarray:
-    """(M, 3) measured, obstacle-occluded and self-occluded counts by marching every ray."""
+    """(M, 3) measured, obstacle-occluded and self-occluded counts by marching every ray.
+
+    A ray self-occludes where its point lies in the box grown by ``config.self_margin``."""
     config = OcclusionConfig() if config is None else config
     p = np.asarray(points, np.float64)[:, :3]
     boxes = np.asarray(boxes, np.float64)
     dist = np.linalg.norm(p, axis=1)
-    inside0 = _in_boxes(p, boxes)
+    inside0 = _in_boxes(p, boxes, config.self_margin)  # rays that self-occlude
     counts = np.zeros((len(boxes), 3), np.int64)
-    counts[:, 0] = inside0.sum(axis=1)
+    counts[:, 0] = _in_boxes(p, boxes).sum(axis=1)
     alive = np.nonzero(dist >= config.min_point_distance)[0]
     k = 1
     while len(alive):
@@ -125,8 +128,9 @@ def main(argv=None) -> int:
     parser.add_argument("--kitti", type=Path, default=None, help="KITTI object root")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--frames", type=int, default=20, help="frames to time (first N)")
-    parser.add_argument("--reference-frames", type=int, default=3,
-                        help="frames (first R) the NumPy reference runs on")
+    parser.add_argument("--reference-frames", type=int, default=None,
+                        help="frames (first R) the NumPy reference runs on (default: all; "
+                             "about 1.2 s per frame)")
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
     root = args.kitti if args.kitti is not None else default_root()
@@ -158,9 +162,8 @@ def main(argv=None) -> int:
         results.append((ground, jax.device_get(out)))
 
     ref_ms, ref_objects, diffs = [], 0, []
-    for (_, points, boxes), (ground, out) in list(zip(frames, results, strict=True))[
-        : args.reference_frames
-    ]:
+    n_ref = len(frames) if args.reference_frames is None else args.reference_frames
+    for (_, points, boxes), (ground, out) in list(zip(frames, results, strict=True))[:n_ref]:
         t = time.perf_counter()
         ref = reference_counts(points, boxes, ground, config)
         ref_ms.append(1000 * (time.perf_counter() - t))
