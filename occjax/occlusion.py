@@ -555,71 +555,82 @@ def _ray_pool(scan_xyz, scan_mask, boxes, box_mask, ground, cand: Candidates,
 # ------------------------------------------------------------------------------------ objects
 
 
-def _object(pool, inside_p, near_p, first, last, n_lost, config: OcclusionConfig):
-    """One object's OccludedObject from its rows of the pool.
-
-    Args: pool (C, 4) pooled rays (x, y, z, s / L); for this box inside_p (C,) P in the box,
-    near_p (C,) P in the grown box (a self ray), first / last (C,) f32 in-box step range;
-    n_lost rays lost to the pool.
-    """
-    R, S, KO = config.max_rays_per_object, config.max_steps_per_ray, config.max_occluded_per_object
-    has_steps = first <= last
-    idx, ray_ok, n_cand = first_true(inside_p | has_steps, R)
-    count = jnp.where(has_steps, last - first + 1.0, 0.0)
-    table = jnp.concatenate(
-        [pool, jnp.stack([first, count, inside_p.astype(jnp.float32),
-                          near_p.astype(jnp.float32)], axis=1)], axis=1
-    )  # (C, 8)
-    rays = materialize(jnp.where(ray_ok[:, None], table[idx], 0.0), n_cand)  # (R, 8)
-    meas = (rays[:, 6] > 0) & ray_ok  # P in the box: a measured point
-    self_ray = (rays[:, 7] > 0) & ray_ok  # P in the grown box: its occluded points are self
-    count = rays[:, 5].astype(jnp.int32)
-    kept = jnp.minimum(count, S)
-
-    # pack the occluded points: slot j -> ray r with offset[r] <= j < offset[r] + kept[r]
-    end = cumsum(kept)
-    offset = end - kept
-    total = end[-1]
-    marks = jnp.zeros((KO,), jnp.int32).at[offset].add(1, mode="drop")
-    ray = jnp.clip(cumsum(marks) - 1, 0, R - 1)
-    info = jnp.concatenate([rays[:, :5], offset.astype(jnp.float32)[:, None]], axis=1)
-    per_slot = materialize(info[ray], total)  # (KO, 6): x, y, z, s / L, first step, offset
-    j = jnp.arange(KO, dtype=jnp.int32)
-    k = per_slot[:, 4] + (j.astype(jnp.float32) - per_slot[:, 5])
-    lam = _lam(k, per_slot[:, 3])
-    occ_ok = j < total
-    occ_pts = jnp.where(occ_ok[:, None], per_slot[:, :3] * lam[:, None], 0.0)
-    occ_self = self_ray[ray]
-    occ_src = jnp.where(occ_ok, jnp.where(occ_self, SOURCE_SELF, SOURCE_OBSTACLE), 0)
-
-    meas_pts = jnp.where(meas[:, None], rays[:, :3], 0.0)
-    in_cap = jnp.clip(KO - offset, 0, kept)  # of each ray's points, those within the capacity
-    n_self = jnp.sum(jnp.where(self_ray, in_cap, 0))
-    n_obstacle = jnp.sum(jnp.where(self_ray, 0, in_cap))
-    dropped_rays = jnp.maximum(n_cand - R, 0) + n_lost
-    dropped_steps = jnp.sum(count - kept)
-    dropped_points = jnp.maximum(total - KO, 0)
-    i32 = lambda v: jnp.asarray(v, jnp.int32)
-    o = jnp.concatenate([jnp.zeros((R, 1), jnp.float32), occ_ok.astype(jnp.float32)[:, None]])
-    return OccludedObject(
-        points=jnp.concatenate([jnp.concatenate([meas_pts, occ_pts]), o], axis=1),
-        source=jnp.concatenate([jnp.zeros((R,), jnp.int8), occ_src.astype(jnp.int8)]),
-        mask=jnp.concatenate([meas, occ_ok]),
-        n_measured=i32(jnp.sum(meas)),
-        n_obstacle=i32(n_obstacle),
-        n_self=i32(n_self),
-        n_overflow=i32(dropped_rays + dropped_steps + dropped_points),
-        n_dropped_rays=i32(dropped_rays),
-        n_dropped_steps=i32(dropped_steps),
-        n_dropped_points=i32(dropped_points),
-        n_rays=i32(n_cand + n_lost),
-    )
+def _rows(table, idx):
+    """``table[m, idx[m, ...]]`` for table (M, n, ...) and int32 idx (M, ...): one flat row gather
+    (XLA:CPU gathers rows of a flat table fast, batched gathers element by element)."""
+    m, n = table.shape[:2]
+    flat = table.reshape(m * n, *table.shape[2:])
+    base = (jnp.arange(m, dtype=jnp.int32) * n).reshape(m, *([1] * (idx.ndim - 1)))
+    return flat[idx + base]
 
 
 def _objects(pool: RayPool, config: OcclusionConfig) -> OccludedObject:
-    one = functools.partial(_object, config=config)
-    return jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0))(
-        pool.rays, pool.inside, pool.near, pool.first, pool.last, pool.n_lost
+    """Every box's OccludedObject from its rows of the pool (leading axis M; see the layout in
+    the module docstring). Written for the whole batch of boxes at once rather than vmapped:
+    XLA:CPU runs the flat forms of the scans and gathers here several times faster."""
+    R, S, KO = config.max_rays_per_object, config.max_steps_per_ray, config.max_occluded_per_object
+    M, C = pool.inside.shape
+    f32, i32 = jnp.float32, jnp.int32
+    rows = jnp.arange(M, dtype=i32)[:, None]
+
+    # the box's rays (P in the box, or some step in it), first R of them in pool order
+    has_steps = pool.first <= pool.last
+    flags = pool.inside | has_steps
+    rank = cumsum(flags.astype(i32), axis=1) - 1  # (M, C)
+    n_cand = rank[:, -1] + 1
+    target = jnp.where(flags & (rank < R), rows * R + rank, M * R)
+    idx = jnp.zeros((M * R,), i32).at[target.reshape(-1)].set(
+        jnp.tile(jnp.arange(C, dtype=i32), M), mode="drop").reshape(M, R)
+    ray_ok = jnp.arange(R, dtype=i32)[None] < n_cand[:, None]
+    idx = jnp.where(ray_ok, idx, 0)
+    count = jnp.where(has_steps, pool.last - pool.first + 1.0, 0.0)
+    per_box = jnp.stack([pool.first, count, pool.inside.astype(f32), pool.near.astype(f32)],
+                        axis=-1)  # (M, C, 4)
+    rays = jnp.concatenate([pool.rays[idx], _rows(per_box, idx)], axis=-1)  # (M, R, 8)
+    rays = materialize(jnp.where(ray_ok[..., None], rays, 0.0), n_cand[0])
+    meas = (rays[..., 6] > 0) & ray_ok  # P in the box: a measured point
+    self_ray = (rays[..., 7] > 0) & ray_ok  # P in the grown box: its occluded points are self
+    count = rays[..., 5].astype(i32)
+    kept = jnp.minimum(count, S)
+
+    # pack the occluded points: slot j -> ray r with offset[r] <= j < offset[r] + kept[r]
+    end = cumsum(kept, axis=1)
+    offset = end - kept
+    total = end[:, -1]
+    marks = jnp.zeros((M * KO,), i32).at[
+        jnp.where(offset < KO, rows * KO + offset, M * KO).reshape(-1)
+    ].add(1, mode="drop").reshape(M, KO)
+    ray = jnp.clip(cumsum(marks, axis=1) - 1, 0, R - 1)  # (M, KO)
+    info = jnp.concatenate([rays[..., :5], offset.astype(f32)[..., None],
+                            self_ray.astype(f32)[..., None]], axis=-1)  # (M, R, 7)
+    per_slot = materialize(_rows(info, ray), total[0])  # (M, KO, 7)
+    j = jnp.arange(KO, dtype=i32)[None]
+    k = per_slot[..., 4] + (j.astype(f32) - per_slot[..., 5])
+    lam = _lam(k, per_slot[..., 3])
+    occ_ok = j < total[:, None]
+    occ_pts = jnp.where(occ_ok[..., None], per_slot[..., :3] * lam[..., None], 0.0)
+    occ_src = jnp.where(occ_ok, jnp.where(per_slot[..., 6] > 0, SOURCE_SELF, SOURCE_OBSTACLE), 0)
+
+    meas_pts = jnp.where(meas[..., None], rays[..., :3], 0.0)
+    in_cap = jnp.clip(KO - offset, 0, kept)  # of each ray's points, those within the capacity
+    n_self = jnp.sum(jnp.where(self_ray, in_cap, 0), axis=1)
+    n_obstacle = jnp.sum(jnp.where(self_ray, 0, in_cap), axis=1)
+    dropped_rays = jnp.maximum(n_cand - R, 0) + pool.n_lost
+    dropped_steps = jnp.sum(count - kept, axis=1)
+    dropped_points = jnp.maximum(total - KO, 0)
+    o = jnp.concatenate([jnp.zeros((M, R, 1), f32), occ_ok.astype(f32)[..., None]], axis=1)
+    return OccludedObject(
+        points=jnp.concatenate([jnp.concatenate([meas_pts, occ_pts], axis=1), o], axis=-1),
+        source=jnp.concatenate([jnp.zeros((M, R), jnp.int8), occ_src.astype(jnp.int8)], axis=1),
+        mask=jnp.concatenate([meas, occ_ok], axis=1),
+        n_measured=jnp.sum(meas, axis=1).astype(i32),
+        n_obstacle=n_obstacle.astype(i32),
+        n_self=n_self.astype(i32),
+        n_overflow=(dropped_rays + dropped_steps + dropped_points).astype(i32),
+        n_dropped_rays=dropped_rays.astype(i32),
+        n_dropped_steps=dropped_steps.astype(i32),
+        n_dropped_points=dropped_points.astype(i32),
+        n_rays=(n_cand + pool.n_lost).astype(i32),
     )
 
 
@@ -694,19 +705,24 @@ def occlude_object(scan_xyz, scan_mask, box, ground,
 
 
 def _capacity(need: int, floor: int, cap: int) -> int:
-    """The smallest power of two >= need (at least ``floor``), at most ``cap``."""
-    return min(cap, max(floor, 1 << max(0, int(need) - 1).bit_length()))
+    """The smallest size ``2^k`` or ``3 * 2^(k-1)`` >= need (at least ``floor``), at most ``cap``:
+    at most a third more than the need, in few distinct (compiled) sizes."""
+    need = max(int(need), int(floor), 1)
+    size = 1 << (need - 1).bit_length()  # the power of two >= need
+    if size >= 4 and 3 * size // 4 >= need:
+        size = 3 * size // 4
+    return min(int(cap), size)
 
 
 def sized_config(config: OcclusionConfig, *, n_candidates=None, pool: RayPool | None = None,
                  min_pool_rays: int = 1024, min_rays: int = 256,
                  min_occluded: int = 1024) -> OcclusionConfig:
-    """``config`` with capacities cut to what one scan needs (powers of two; host-side).
+    """``config`` with capacities cut to what one scan needs (host-side).
 
     ``n_candidates`` (from ``Candidates``) sizes ``max_pool_rays``; ``pool`` (a ``RayPool``) sizes
-    ``max_rays_per_object`` and ``max_occluded_per_object`` by its largest box. The capacities of
-    ``config`` stay the upper bounds (a need beyond them overflows, counted as ever); powers of two
-    keep the number of compiled shapes small.
+    ``max_rays_per_object`` and ``max_occluded_per_object`` by its largest box. Sizes are powers of
+    two and 1.5 times powers of two (few compiled shapes, at most a third unused); the capacities
+    of ``config`` stay the upper bounds (a need beyond them overflows, counted as ever).
     """
     changes = {}
     if n_candidates is not None:
@@ -725,7 +741,7 @@ def occlude_scan_sized(scan_xyz, scan_mask, boxes, box_mask, ground,
     """``occlude_scan`` with the capacities of each stage sized to this scan (host-side).
 
     The stages run as three jitted calls; between them the host reads the scan's needs (two
-    scalars) and picks capacities with ``sized_config`` (powers of two, bounded by ``config``),
+    scalars) and picks capacities with ``sized_config`` (bounded by ``config``),
     so a scan with small objects costs little while the bounds stay generous. The counts and
     points are those of ``occlude_scan`` with ``config``; only the number of (masked) slots
     ``K`` of the result differs. Not jit-able itself (it reads the needs); use ``occlude_scan``

@@ -14,9 +14,22 @@ def cumsum(x, axis: int = -1, block: int = 16):
     """Inclusive cumulative sum of int32 ``x`` along ``axis`` (XLA:CPU's cumsum is slow).
 
     Two levels: a short unrolled running sum inside blocks of ``block`` entries, then an
-    associative scan over the block totals. Same result as ``jnp.cumsum``.
+    associative scan over the block totals. Several rows are summed as one flat row (XLA:CPU
+    scans a batch of rows ~2x slower) and each row's start subtracted, exact as long as the
+    total of all rows fits in int32. Same result as ``jnp.cumsum``.
     """
     x = jnp.moveaxis(jnp.asarray(x, jnp.int32), axis, -1)
+    if x.size:
+        x = _stored(x)  # else XLA:CPU recomputes x's producers in each of the block columns
+    if x.ndim > 1 and x.size:
+        flat = _cumsum_1d(x.reshape(-1), block).reshape(x.shape)
+        ends = flat[..., -1].reshape(-1)  # running total at the end of each row
+        start = jnp.concatenate([jnp.zeros((1,), jnp.int32), ends[:-1]])
+        return jnp.moveaxis(flat - start.reshape(*x.shape[:-1], 1), -1, axis)
+    return jnp.moveaxis(_cumsum_1d(x, block), -1, axis)
+
+
+def _cumsum_1d(x, block: int):
     n = x.shape[-1]
     pad = (-n) % block
     y = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, pad)])
@@ -27,8 +40,14 @@ def cumsum(x, axis: int = -1, block: int = 16):
     inner = jnp.stack(cols, axis=-1)
     tot = inner[..., -1]
     outer = jax.lax.associative_scan(jnp.add, tot, axis=tot.ndim - 1) - tot
-    out = (inner + outer[..., None]).reshape(*x.shape[:-1], n + pad)[..., :n]
-    return jnp.moveaxis(out, -1, axis)
+    return (inner + outer[..., None]).reshape(*x.shape[:-1], n + pad)[..., :n]
+
+
+def _stored(x):
+    """int array ``x`` computed once and stored (see ``materialize``); the predicate, ``x``'s first
+    entry as a float times 0 equals 0, holds for every integer."""
+    pred = x.reshape(-1)[0].astype(jnp.float32) * 0.0 == 0.0
+    return jax.lax.cond(pred, lambda t: t, jnp.zeros_like, x)
 
 
 def materialize(tree, count):

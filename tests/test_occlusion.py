@@ -246,11 +246,14 @@ def test_self_margin_only_moves_points_between_sources(real):
     assert int(res.n_self[:m].sum() - out.n_self.sum()) > 100  # the margin matters here
 
 
-def test_sized_config_powers_of_two_within_bounds():
+def test_sized_config_sizes_within_bounds():
+    """Sizes 2^k and 1.5 * 2^k from the floor up, bounded by the config's capacities."""
     cfg = OcclusionConfig(max_pool_rays=5000, max_rays_per_object=3000,
                           max_occluded_per_object=70000)
-    assert sized_config(cfg, n_candidates=3).max_pool_rays == 1024  # the floor
-    assert sized_config(cfg, n_candidates=1025).max_pool_rays == 2048
+    size = lambda n: sized_config(cfg, n_candidates=n).max_pool_rays
+    assert size(3) == 1024  # the floor
+    assert [size(n) for n in (1024, 1025, 1536, 1537, 2048, 2049, 3072, 3073)] == [
+        1024, 1536, 1536, 2048, 2048, 3072, 3072, 4096]
     assert sized_config(cfg, n_candidates=4096).max_pool_rays == 4096
     assert sized_config(cfg, n_candidates=4097).max_pool_rays == 5000  # the bound
     assert sized_config(cfg, n_candidates=9999).max_pool_rays == 5000  # overflows, counted
