@@ -19,13 +19,19 @@ import json
 import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from occjax.data.dataset import frame_objects, list_frames
+from occjax.data.dataset import (
+    PaddedScan,
+    frame_objects,
+    list_frames,
+    pad_boxes,
+    pad_scan,
+    padded_count,
+)
 from occjax.data.kitti import load_frame
 from occjax.ground import GroundConfig, fit_ground, fit_ground_plane, ground_height
 from occjax.occlusion import OccludedObject, OcclusionConfig, occlude_scan_sized
@@ -34,49 +40,6 @@ DEFAULT_GROUND = GroundConfig()
 DEFAULT_OCCLUSION = OcclusionConfig()
 FIELDS = ("frame", "index", "type", "kitti_occluded", "n_points", "n_occluded_obstacle",
           "n_occluded_self", "ground_z", "box_bottom_z")
-
-
-def padded_count(m: int) -> int:
-    """Boxes are padded (masked) to ``m`` up to 4, else to a multiple of 4, so that few shapes
-    are compiled while little work is spent on padding (a masked box costs as much as a real
-    one: its capacities are fixed)."""
-    return max(m, 1) if m <= 4 else -(-m // 4) * 4
-
-
-class PaddedScan(NamedTuple):
-    """A scan on the device, zero-padded to a bucketed length (``pad_scan``).
-
-    points: (N', C) f32 the scan's columns (x, y, z, reflectance), velodyne frame, m.
-    mask: (N',) bool the real rows.
-    """
-
-    points: jax.Array
-    mask: jax.Array
-
-
-def pad_scan(points: np.ndarray, bucket: int = 32768) -> PaddedScan:
-    """(N, C) points -> PaddedScan zero-padded to a multiple of ``bucket`` rows, so scans of
-    different sizes share compiled shapes. One contiguous copy and one transfer: the jitted
-    functions read columns 0-2 themselves."""
-    points = np.asarray(points, np.float32)
-    n = len(points)
-    size = max(bucket, -(-n // bucket) * bucket)
-    padded = _aligned_empty((size, points.shape[1]), np.float32)
-    padded[:n] = points
-    padded[n:] = 0.0
-    mask = _aligned_empty((size,), np.bool_)
-    mask[:n] = True
-    mask[n:] = False
-    return PaddedScan(jax.device_put(padded), jax.device_put(mask))
-
-
-def _aligned_empty(shape, dtype, align: int = 64) -> np.ndarray:
-    """An uninitialised array whose data is ``align``-byte aligned: the CPU backend then uses the
-    host buffer as it is instead of copying it (a scan: 0.05 instead of ~0.4 ms)."""
-    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
-    buf = np.empty(nbytes + align, np.uint8)
-    offset = (-buf.ctypes.data) % align
-    return buf[offset: offset + nbytes].view(dtype).reshape(shape)
 
 
 def _scan(points) -> PaddedScan:
@@ -100,11 +63,7 @@ def occlude_frame(points, boxes: np.ndarray, ground,
     padded to ``padded_count(M)`` (masked); the result keeps the box padding, its slot count K
     is sized to the frame."""
     scan = _scan(points)
-    m = len(boxes)
-    size = padded_count(m)
-    padded = np.zeros((size, 7), np.float32)
-    padded[:m] = boxes
-    padded_boxes, box_mask = jax.device_put((padded, np.arange(size) < m))
+    padded_boxes, box_mask = pad_boxes(boxes, padded_count(len(boxes)))
     return occlude_scan_sized(scan.points, scan.mask, padded_boxes, box_mask, ground, config)
 
 

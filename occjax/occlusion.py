@@ -65,6 +65,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from occjax.ground import PlaneGround, PolarGround, sector_weights
 from occjax.xla_cpu import any_rows, cumsum, first_true, materialize, min_cols
@@ -704,35 +705,36 @@ def occlude_object(scan_xyz, scan_mask, box, ground,
     return jax.tree_util.tree_map(lambda v: v[0], out)
 
 
-def _capacity(need: int, floor: int, cap: int) -> int:
-    """The smallest size ``2^k`` or ``3 * 2^(k-1)`` >= need (at least ``floor``), at most ``cap``:
-    at most a third more than the need, in few distinct (compiled) sizes."""
-    need = max(int(need), int(floor), 1)
-    size = 1 << (need - 1).bit_length()  # the power of two >= need
-    if size >= 4 and 3 * size // 4 >= need:
-        size = 3 * size // 4
+def _capacity(need: int, floor: int, cap: int, growth: float) -> int:
+    """The smallest size ``floor * growth^k`` (rounded up to a multiple of 256) >= need, at most
+    ``cap``."""
+    need, size = int(need), int(floor)
+    while size < need and size < cap:
+        size = -(-int(np.ceil(size * growth)) // 256) * 256
     return min(int(cap), size)
 
 
 def sized_config(config: OcclusionConfig, *, n_candidates=None, pool: RayPool | None = None,
-                 min_pool_rays: int = 1024, min_rays: int = 256,
+                 growth: float = 2**0.5, min_pool_rays: int = 1024, min_rays: int = 256,
                  min_occluded: int = 1024) -> OcclusionConfig:
     """``config`` with capacities cut to what one scan needs (host-side).
 
     ``n_candidates`` (from ``Candidates``) sizes ``max_pool_rays``; ``pool`` (a ``RayPool``) sizes
-    ``max_rays_per_object`` and ``max_occluded_per_object`` by its largest box. Sizes are powers of
-    two and 1.5 times powers of two (few compiled shapes, at most a third unused); the capacities
-    of ``config`` stay the upper bounds (a need beyond them overflows, counted as ever).
+    ``max_rays_per_object`` and ``max_occluded_per_object`` by its largest box. Sizes grow from
+    the ``min_*`` floors by ``growth`` (sqrt 2: 1024, 1536, 2048, 3072, ...; a larger growth
+    compiles fewer shapes and wastes more); the capacities of ``config`` stay the upper bounds
+    (a need beyond them overflows, counted as ever).
     """
     changes = {}
     if n_candidates is not None:
         changes["max_pool_rays"] = _capacity(int(n_candidates), min_pool_rays,
-                                             config.max_pool_rays)
+                                             config.max_pool_rays, growth)
     if pool is not None:
         n_rays, n_steps = jax.device_get((jnp.max(pool.n_rays), jnp.max(pool.n_steps)))
-        changes["max_rays_per_object"] = _capacity(n_rays, min_rays, config.max_rays_per_object)
-        changes["max_occluded_per_object"] = _capacity(n_steps, min_occluded,
-                                                       config.max_occluded_per_object)
+        changes["max_rays_per_object"] = _capacity(n_rays, min_rays, config.max_rays_per_object,
+                                                   growth)
+        changes["max_occluded_per_object"] = _capacity(
+            n_steps, min_occluded, config.max_occluded_per_object, growth)
     return dataclasses.replace(config, **changes)
 
 

@@ -1,10 +1,11 @@
 """Ground, occlusion and sampling of every labelled object of a set of frames, cached on disk.
 
-Per frame (one jit-compiled function over padded arrays, :func:`process_frame`):
+Per frame (jit-compiled stages over padded arrays, :func:`process_frame`):
 
 1. ``occjax.data.load_frame`` and ``frame_objects``: the scan and the non-DontCare boxes;
 2. ground model of the scan (``occjax.ground.fit``; method ``ground_method``);
-3. occlusion of every object against the whole scan (``occjax.occlusion.occlude_scan``);
+3. occlusion of every object against the whole scan (the stages of
+   ``occjax.occlusion.occlude_scan``, capacities sized to the frame);
 4. two fixed samples of ``num_points`` points per object (``occjax.sampling.sample_points``):
    ``points`` from the measured and occluded points (the 4D input, ``occluded_fraction``) and
    ``points_raw`` from the measured points only (source 0; o = 0; the 3D "raw" input). The keys
@@ -53,17 +54,25 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from occjax.data.classes import IGNORED, class_index
-from occjax.data.dataset import frame_objects, list_frames
+from occjax.data.dataset import frame_objects, list_frames, pad_boxes, pad_scan
 from occjax.data.kitti import Frame, frame_paths, load_frame
 from occjax.files import atomic_write_bytes, atomic_write_json
 from occjax.ground import GroundConfig
 from occjax.ground import fit as fit_ground_model
-from occjax.occlusion import OcclusionConfig, occlude_scan
+from occjax.occlusion import (
+    OcclusionConfig,
+    candidate_rays,
+    occluded_points,
+    ray_pool,
+    sized_config,
+)
 from occjax.sampling import sample_points
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3  # 3: capacities sized per frame (the samples' slot counts), self_margin
 SCAN_BUCKET = 65536  # scans are padded to a multiple of this many points (few compilations)
-MIN_BOXES = 16  # boxes are padded to a power of two >= this
+SIZE_GROWTH = 4.0  # occlusion capacities per frame: 1024, 4096, 16384, ... (sized_config)
+# Boxes are padded to a power of two >= 4. Compiling a new shape (~2.5 s) costs far more than
+# the per-frame work (~50 ms), so few shapes beat little padding.
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,55 +136,24 @@ def frame_fingerprint(root: Path, split: str, frame_id: str) -> str:
     return h.hexdigest()[:16]
 
 
-def _bucket(n: int, size: int) -> int:
-    return max(size, -(-n // size) * size)
-
-
-def _pow2(n: int) -> int:
-    return max(MIN_BOXES, 1 << max(0, (n - 1).bit_length()))
-
-
-@functools.partial(
-    jax.jit,
-    static_argnames=(
-        "ground_config",
-        "ground_method",
-        "occlusion_config",
-        "num_points",
-        "occluded_fraction",
-    ),
-)
-def process_frame(
-    scan_xyz: jax.Array,
-    scan_mask: jax.Array,
-    boxes: jax.Array,
-    box_mask: jax.Array,
-    key: jax.Array,
-    *,
-    ground_config: GroundConfig,
-    ground_method: str,
-    occlusion_config: OcclusionConfig,
-    num_points: int,
-    occluded_fraction: float,
-) -> dict[str, jax.Array]:
-    """Ground + occlusion + sampling of one padded frame.
-
-    Args:
-      scan_xyz: (N, 3) f32 velodyne points, m; scan_mask (N,) bool valid rows.
-      boxes: (M, 7) f32 (x, y, z, l, w, h, yaw); box_mask (M,) bool valid rows.
-      key: PRNG key of the frame, split into (ground, objects); object i samples with
-        ``fold_in(objects key, i)`` (the RANSAC plane ground uses the ground key).
-    Returns:
-      dict of points, points_raw (M, P, 4), mask, mask_raw (M, P), n_points, n_obstacle,
-      n_self, overflow (M,) int32.
-    """
-    k_ground, k_objects = jax.random.split(key)
+@functools.partial(jax.jit, static_argnames=("ground_config", "ground_method", "occlusion_config"))
+def _ground_and_candidates(scan_xyz, scan_mask, boxes, box_mask, key, *, ground_config,
+                           ground_method, occlusion_config):
+    k_ground, _ = jax.random.split(key)
     ground = fit_ground_model(
         scan_xyz, scan_mask, ground_config, key=k_ground, method=ground_method
     )
-    occ = occlude_scan(scan_xyz, scan_mask, boxes, box_mask, ground, occlusion_config)
+    return ground, candidate_rays(scan_xyz, scan_mask, boxes, box_mask, occlusion_config)
+
+
+@functools.partial(jax.jit, static_argnames=("occlusion_config", "num_points",
+                                             "occluded_fraction"))
+def _occlude_and_sample(pool, box_mask, key, *, occlusion_config, num_points,
+                        occluded_fraction):
+    _, k_objects = jax.random.split(key)
+    occ = occluded_points(pool, occlusion_config)
     measured = occ._replace(mask=occ.mask & (occ.source == 0))
-    keys = jax.vmap(lambda i: jax.random.fold_in(k_objects, i))(jnp.arange(boxes.shape[0]))
+    keys = jax.vmap(lambda i: jax.random.fold_in(k_objects, i))(jnp.arange(box_mask.shape[0]))
 
     def sample(objects, fraction):
         fn = lambda k, o: sample_points(k, o, num_points, fraction)
@@ -194,6 +172,59 @@ def process_frame(
         "n_self": occ.n_self.astype(jnp.int32),
         "overflow": occ.n_overflow.astype(jnp.int32),
     }
+
+
+def _tied(sized: OcclusionConfig, bounds: OcclusionConfig) -> OcclusionConfig:
+    """Object capacities on one scale, ``rays = occluded / 4``, each at least its ``sized`` value
+    and at most its ``bounds`` value (fewer distinct compiled shapes)."""
+    size = min(max(sized.max_occluded_per_object, 4 * sized.max_rays_per_object),
+               bounds.max_occluded_per_object)
+    rays = min(max(sized.max_rays_per_object, size // 4), bounds.max_rays_per_object)
+    return dataclasses.replace(sized, max_occluded_per_object=size, max_rays_per_object=rays)
+
+
+def process_frame(
+    scan_xyz: jax.Array,
+    scan_mask: jax.Array,
+    boxes: jax.Array,
+    box_mask: jax.Array,
+    key: jax.Array,
+    *,
+    ground_config: GroundConfig,
+    ground_method: str,
+    occlusion_config: OcclusionConfig,
+    num_points: int,
+    occluded_fraction: float,
+) -> dict[str, jax.Array]:
+    """Ground + occlusion + sampling of one padded frame.
+
+    Three compiled stages (``occjax.occlusion``: ground and candidate rays, the ray pool, the
+    objects and their samples) with the occlusion capacities sized to the frame between them
+    (``sized_config``, bounded by ``occlusion_config``): the counts are those of fixed
+    capacities, at a fraction of the cost.
+
+    Args:
+      scan_xyz: (N, >=3) f32 velodyne points, m; scan_mask (N,) bool valid rows.
+      boxes: (M, 7) f32 (x, y, z, l, w, h, yaw); box_mask (M,) bool valid rows.
+      key: PRNG key of the frame, split into (ground, objects); object i samples with
+        ``fold_in(objects key, i)`` (the RANSAC plane ground uses the ground key).
+    Returns:
+      dict of points, points_raw (M, P, 4), mask, mask_raw (M, P), n_points, n_obstacle,
+      n_self, overflow (M,) int32.
+    """
+    ground, cand = _ground_and_candidates(
+        scan_xyz, scan_mask, boxes, box_mask, key, ground_config=ground_config,
+        ground_method=ground_method, occlusion_config=occlusion_config,
+    )
+    # sizes in steps of 4: a dataset's frames then share few compiled shapes
+    pool_config = sized_config(occlusion_config, n_candidates=jax.device_get(cand.n_candidates),
+                               growth=SIZE_GROWTH)
+    pool = ray_pool(scan_xyz, scan_mask, boxes, box_mask, ground, cand, pool_config)
+    return _occlude_and_sample(
+        pool, box_mask, key, occlusion_config=_tied(
+            sized_config(pool_config, pool=pool, growth=SIZE_GROWTH), occlusion_config),
+        num_points=num_points, occluded_fraction=occluded_fraction,
+    )
 
 
 def frame_key(seed: int, frame_id: str) -> jax.Array:
@@ -228,19 +259,11 @@ def compute_frame(
             **{k: np.zeros(0, np.int32) for k in ("n_points", "n_obstacle", "n_self", "overflow")},
         )
         return out
-    n = frame.points.shape[0]
-    n_pad, m_pad = _bucket(n, SCAN_BUCKET), _pow2(m)
-    scan = np.zeros((n_pad, 3), np.float32)
-    scan[:n] = frame.points[:, :3]
-    scan_mask = np.arange(n_pad) < n
-    boxes = np.zeros((m_pad, 7), np.float32)
-    boxes[:m] = out["box"]
-    boxes[m:, 3:6] = 0.1  # valid-looking padding boxes far away; masked out
-    boxes[m:, 0] = 1000.0
-    box_mask = np.arange(m_pad) < m
+    scan = pad_scan(frame.points, SCAN_BUCKET)
+    boxes, box_mask = pad_boxes(out["box"], max(4, 1 << (m - 1).bit_length()))
     res = process_frame(
-        scan,
-        scan_mask,
+        scan.points,
+        scan.mask,
         boxes,
         box_mask,
         frame_key(settings.seed, frame_id),

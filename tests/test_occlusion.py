@@ -22,9 +22,10 @@ import numpy as np
 import pytest
 
 from occjax.data.boxes import labels_to_boxes, points_in_boxes
+from occjax.data.dataset import pad_scan
 from occjax.data.kitti import load_frame
 from occjax.ground import PlaneGround, ground_height
-from occjax.inspect import fit_frame_ground, occlude_frame, pad_scan
+from occjax.inspect import fit_frame_ground, occlude_frame
 from occjax.occlusion import (
     SOURCE_OBSTACLE,
     SOURCE_SELF,
@@ -247,16 +248,16 @@ def test_self_margin_only_moves_points_between_sources(real):
 
 
 def test_sized_config_sizes_within_bounds():
-    """Sizes 2^k and 1.5 * 2^k from the floor up, bounded by the config's capacities."""
+    """Sizes grow from the floor by the growth factor (rounded up to multiples of 256), bounded
+    by the config's capacities."""
     cfg = OcclusionConfig(max_pool_rays=5000, max_rays_per_object=3000,
                           max_occluded_per_object=70000)
-    size = lambda n: sized_config(cfg, n_candidates=n).max_pool_rays
+    size = lambda n, g=2**0.5: sized_config(cfg, n_candidates=n, growth=g).max_pool_rays
     assert size(3) == 1024  # the floor
-    assert [size(n) for n in (1024, 1025, 1536, 1537, 2048, 2049, 3072, 3073)] == [
-        1024, 1536, 1536, 2048, 2048, 3072, 3072, 4096]
-    assert sized_config(cfg, n_candidates=4096).max_pool_rays == 4096
-    assert sized_config(cfg, n_candidates=4097).max_pool_rays == 5000  # the bound
-    assert sized_config(cfg, n_candidates=9999).max_pool_rays == 5000  # overflows, counted
+    # 1024, 1448.2 -> 1536, 2172.2 -> 2304, 3258.3 -> 3328, 4706.5 -> 4864, then the bound
+    assert [size(n) for n in (1024, 1025, 1536, 1537, 2305, 3329, 4864, 4865, 9999)] == [
+        1024, 1536, 1536, 2304, 3328, 4864, 4864, 5000, 5000]
+    assert [size(n, 4.0) for n in (1024, 1025, 4096, 4097)] == [1024, 4096, 4096, 5000]
     assert sized_config(cfg) == cfg
 
 

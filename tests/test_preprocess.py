@@ -11,6 +11,9 @@ import pytest
 from occjax import preprocess
 from occjax.data import class_index, frame_objects, load_frame, points_in_boxes
 from occjax.data.classes import IGNORED
+from occjax.data.dataset import pad_scan
+from occjax.inspect import fit_frame_ground
+from occjax.occlusion import occlude_scan
 
 FRAMES = ("000001", "000002", "000003")
 SETTINGS = preprocess.PreprocessSettings(num_points=32, occluded_fraction=0.5, seed=3)
@@ -54,6 +57,16 @@ def test_objects_match_the_data_layer(kitti_root, cached):
     for key in ("n_obstacle", "n_self", "overflow"):
         assert arrays[key].shape == (m,) and (arrays[key] >= 0).all()
     assert (arrays["overflow"] == 0).all()
+    # the staged, sized computation gives the counts of occlude_scan at fixed capacities
+    for fid in FRAMES:
+        frame = load_frame(kitti_root, fid)
+        recs = [r for r in frame_objects(frame, 7) if r.class_id != IGNORED]
+        scan = pad_scan(frame.points)
+        fixed = occlude_scan(scan.points, scan.mask, np.array([r.box for r in recs]), None,
+                             fit_frame_ground(scan), SETTINGS.occlusion)
+        mine = arrays["frame_id"] == fid
+        for key, ref in (("n_obstacle", fixed.n_obstacle), ("n_self", fixed.n_self)):
+            np.testing.assert_array_equal(arrays[key][mine], np.asarray(ref), key)
     assert set(np.unique(arrays["points"][..., 3][arrays["mask"]])) <= {0.0, 1.0}
 
 

@@ -23,10 +23,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from occjax.data.dataset import frame_objects, list_frames
+from occjax.data.dataset import frame_objects, list_frames, pad_scan
 from occjax.data.kitti import load_frame
 from occjax.ground import PolarGround
-from occjax.inspect import fit_frame_ground, occlude_frame, pad_scan
+from occjax.inspect import fit_frame_ground, occlude_frame
 from occjax.occlusion import OcclusionConfig
 
 REPO = Path(__file__).resolve().parents[2]

@@ -1,7 +1,8 @@
 """A KITTI object root: where it is, which frames it holds, and each labelled object as a sample.
 
 The object cloud of a labelled object is the scan's points inside its 3D box; every other point of
-the scan is the obstacle cloud (which may occlude it).
+the scan is the obstacle cloud (which may occlude it). ``pad_scan`` / ``pad_boxes`` put a frame on
+the device padded to bucketed shapes, for the jitted ground and occlusion functions.
 """
 
 from __future__ import annotations
@@ -10,7 +11,9 @@ import dataclasses
 import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
+import jax
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -178,3 +181,60 @@ def build_index(
         )
         objects.extend(frame_objects(frame, num_classes, person_sitting))
     return KittiIndex(root=root, split=split, frame_ids=frame_ids, objects=tuple(objects))
+
+
+# ------------------------------------------------------------------ padded device arrays
+
+
+def padded_count(m: int) -> int:
+    """Boxes are padded (masked) to ``m`` up to 4, else to a multiple of 4, so that few shapes
+    are compiled while little work is spent on padding (a masked box costs about as much as a
+    real one)."""
+    return max(m, 1) if m <= 4 else -(-m // 4) * 4
+
+
+def pad_boxes(boxes: np.ndarray, size: int) -> tuple[jax.Array, jax.Array]:
+    """(M, 7) boxes -> ((size, 7) f32 zero-padded, (size,) bool real rows) on the device; a zero
+    box is degenerate and masked anyway."""
+    boxes = np.asarray(boxes, np.float32).reshape(-1, 7)
+    if len(boxes) > size:
+        raise ValueError(f"pad_boxes: {len(boxes)} boxes do not fit {size} rows")
+    padded = np.zeros((size, 7), np.float32)
+    padded[: len(boxes)] = boxes
+    return jax.device_put(padded), jax.device_put(np.arange(size) < len(boxes))
+
+
+class PaddedScan(NamedTuple):
+    """A scan on the device, zero-padded to a bucketed length (``pad_scan``).
+
+    points: (N', C) f32 the scan's columns (x, y, z, reflectance), velodyne frame, m.
+    mask: (N',) bool the real rows.
+    """
+
+    points: jax.Array
+    mask: jax.Array
+
+
+def pad_scan(points: np.ndarray, bucket: int = 32768) -> PaddedScan:
+    """(N, C) points -> PaddedScan zero-padded to a multiple of ``bucket`` rows, so scans of
+    different sizes share compiled shapes. One contiguous copy and one transfer: the jitted
+    functions read columns 0-2 themselves."""
+    points = np.asarray(points, np.float32)
+    n = len(points)
+    size = max(bucket, -(-n // bucket) * bucket)
+    padded = _aligned_empty((size, points.shape[1]), np.float32)
+    padded[:n] = points
+    padded[n:] = 0.0
+    mask = _aligned_empty((size,), np.bool_)
+    mask[:n] = True
+    mask[n:] = False
+    return PaddedScan(jax.device_put(padded), jax.device_put(mask))
+
+
+def _aligned_empty(shape, dtype, align: int = 64) -> np.ndarray:
+    """An uninitialised array whose data is ``align``-byte aligned: the CPU backend then uses the
+    host buffer as it is instead of copying it (a scan: 0.05 instead of ~0.4 ms)."""
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    buf = np.empty(nbytes + align, np.uint8)
+    offset = (-buf.ctypes.data) % align
+    return buf[offset: offset + nbytes].view(dtype).reshape(shape)
