@@ -36,10 +36,17 @@ How it is computed (never by marching whole rays):
    computed directly and the ray's first below-ground step is the minimum over pieces. Only the
    steps up to the ray's last in-box step matter, so the pieces are solved over a window of
    ``ground_window`` pieces from the first step; the few rays (far occluders) that need more get
-   all pieces in a second pool (``max_long_rays``). The in-box range is cut at the stop.
+   all pieces in a second pool (``max_long_rays``, solved at the smallest of three sizes that
+   holds them). The in-box range is cut at the stop.
 4. Per box, the candidate rays are gathered (``max_rays_per_object``) and their occluded points
    written compactly (a cumulative sum of the per-ray counts maps output slots to rays),
    ``max_occluded_per_object`` slots per box.
+
+These are three public, jitted stages: ``candidate_rays`` (1), ``ray_pool`` (2-3, its ``RayPool``
+also holds each box's needs) and ``occluded_points`` (4); ``occlude_scan`` is the three in one
+pure fixed-shape function. Fixed capacities cost the same whatever a scan holds, so the
+host-side ``occlude_scan_sized`` reads the needs between the stages and runs each with
+capacities cut to the scan (``sized_config``; same counts and points, fewer masked slots).
 
 Fixed capacities never truncate silently: rays that do not fit the pool or a box's ray capacity,
 steps of one ray beyond ``max_steps_per_ray`` and occluded points beyond the per-object capacity
