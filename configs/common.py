@@ -47,6 +47,8 @@ def get_base(num_classes: int, input_mode: str, arg: str = "") -> ml_collections
     c.data.source = "auto"  # 'auto' (KITTI if found, else synthetic) | 'kitti' | 'synthetic'
     c.data.kitti_root = ""  # '' = $KITTI_ROOT or data/kitti (occjax.data.find_kitti_root)
     c.data.cache_dir = "data"  # synthetic scenes and preprocessing caches go below this folder
+    # the command line keeps compiled XLA programs in <cache_dir>/jax_cache between runs
+    c.data.compile_cache = True
     c.data.num_classes = num_classes
     c.data.person_sitting = "drop"  # 'drop' | 'pedestrian' | 'misc'
     c.data.val_fraction = 0.15  # share of training frames held out for checkpoint selection

@@ -905,6 +905,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except config_lib.ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if config.data.get("compile_cache", False):
+        # compiled programs persist between runs (sweep runs, reruns of an experiment): each
+        # new shape of the preprocessing and the train step otherwise compiles again (~1-3 s)
+        jax.config.update("jax_compilation_cache_dir",
+                          str(Path(config.data.cache_dir) / "jax_cache"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     try:
         train_and_evaluate(config, opts["--workdir"])
     except KeyboardInterrupt:
