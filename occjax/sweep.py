@@ -75,6 +75,7 @@ def prepare_data(configs: Sequence[str], preset: str, overrides: Sequence[str]) 
 
     for name in configs:
         config = config_lib.load_config(_spec(name, preset), overrides)
+        train.enable_compile_cache(config)
         print(f"[sweep] preparing data for {name}", flush=True)
         train.prepare_datasets(config, progress=True)
 

@@ -885,6 +885,16 @@ USAGE = """usage: python -m occjax.train --config NAME[:ARG] --workdir DIR [--se
 """
 
 
+def enable_compile_cache(config) -> None:
+    """With ``config.data.compile_cache``, JAX keeps compiled programs in
+    ``<data.cache_dir>/jax_cache`` between processes (command-line runs only: it is global state).
+    Each new shape of the preprocessing and the train step otherwise compiles again (~1-3 s)."""
+    if config.data.get("compile_cache", False):
+        jax.config.update("jax_compilation_cache_dir",
+                          str(Path(config.data.cache_dir) / "jax_cache"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if any(a in ("-h", "--help") for a in argv):
@@ -905,12 +915,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except config_lib.ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    if config.data.get("compile_cache", False):
-        # compiled programs persist between runs (sweep runs, reruns of an experiment): each
-        # new shape of the preprocessing and the train step otherwise compiles again (~1-3 s)
-        jax.config.update("jax_compilation_cache_dir",
-                          str(Path(config.data.cache_dir) / "jax_cache"))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    enable_compile_cache(config)
     try:
         train_and_evaluate(config, opts["--workdir"])
     except KeyboardInterrupt:
