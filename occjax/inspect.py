@@ -9,12 +9,14 @@ itself (``occjax.occlusion``, ground from ``occjax.ground.fit_ground``), the est
 height under the box centre and the box's bottom height (velodyne frame, m). ``--json`` prints one
 JSON object per line, else a table; a summary (Spearman rank correlation of the obstacle-occluded
 fraction with the KITTI occlusion label 0-2) goes to stderr. ``--plot DIR`` writes one PNG per
-object: bird's-eye and side views with the points coloured by source.
+object: bird's-eye and side views with the points coloured by source. ``--self-margin M`` sets
+``OcclusionConfig.self_margin`` (0: the paper's literal obstacle / self split).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Iterator, Sequence
@@ -200,9 +202,10 @@ def plot_object(path: Path, points: np.ndarray, box: np.ndarray, obj: OccludedOb
 
 
 def iter_records(root, frames: Sequence[str], split: str, plot_dir: Path | None,
-                 ground_method: str = "gp") -> Iterator[dict]:
+                 ground_method: str = "gp",
+                 config: OcclusionConfig = DEFAULT_OCCLUSION) -> Iterator[dict]:
     for frame_id in frames:
-        records, (points, boxes, out) = frame_records(root, frame_id, split,
+        records, (points, boxes, out) = frame_records(root, frame_id, split, config=config,
                                                        ground_method=ground_method, keep=True)
         for i, rec in enumerate(records):
             if plot_dir is not None:
@@ -222,7 +225,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     parser.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write PNGs here")
     parser.add_argument("--ground", choices=("gp", "plane"), default="gp")
+    parser.add_argument("--self-margin", type=float, default=DEFAULT_OCCLUSION.self_margin,
+                        metavar="M", help="rays through points within M m of a box self-occlude "
+                        "(default %(default)s; 0: the paper's literal split)")
     args = parser.parse_args(argv)
+    config = dataclasses.replace(DEFAULT_OCCLUSION, self_margin=args.self_margin)
     frames = ([f"{int(f):06d}" for f in args.frames] if args.frames
               else list(list_frames(args.root, args.split)))
     if args.plot is not None:
@@ -231,7 +238,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.json:
         print(f"{'frame':6s} {'idx':>3s} {'type':14s} {'occ':>3s} {'dist':>6s} {'points':>7s} "
               f"{'obstacle':>8s} {'self':>7s} {'frac':>5s} {'ground_z':>8s} {'bottom_z':>8s}")
-    for rec in iter_records(args.root, frames, args.split, args.plot, args.ground):
+    for rec in iter_records(args.root, frames, args.split, args.plot, args.ground, config):
         records.append(rec)
         if args.json:
             print(json.dumps(rec), flush=True)

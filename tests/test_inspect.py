@@ -48,6 +48,15 @@ def test_inspect_json_matches_independent_computation(kitti_root, capsys, tmp_pa
     for r, f in zip(records, found, strict=True):
         assert abs(r["n_occluded_obstacle"] - int((f[:, 5] == 0).sum())) <= 2
         assert abs(r["n_occluded_self"] - int((f[:, 5] == 1).sum())) <= 2
+    # --self-margin 0: the paper's literal split, against the reference with no margin
+    assert inspector.main([str(kitti_root), "--frames", "10", "--json",
+                           "--self-margin", "0"]) == 0
+    literal = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    _, found = march(frame.points, boxes, ground, self_margin=0.0)
+    for r, f in zip(literal, found, strict=True):
+        assert abs(r["n_occluded_obstacle"] - int((f[:, 5] == 0).sum())) <= 2
+        assert abs(r["n_occluded_self"] - int((f[:, 5] == 1).sum())) <= 2
+    assert sum(r["n_occluded_self"] for r in literal) < sum(r["n_occluded_self"] for r in records)
     assert len(list(tmp_path.glob("000010_*.png"))) == len(records)
 
 
