@@ -187,10 +187,10 @@ def build_index(
 
 
 def padded_count(m: int) -> int:
-    """Boxes are padded (masked) to ``m`` up to 4, else to a multiple of 4, so that few shapes
+    """Boxes are padded (masked) to ``m`` up to 4, else to an even count, so that few shapes
     are compiled while little work is spent on padding (a masked box costs about as much as a
-    real one)."""
-    return max(m, 1) if m <= 4 else -(-m // 4) * 4
+    real one; frames with 5-9 objects carry most of a dataset's occlusion time)."""
+    return max(m, 1) if m <= 4 else -(-m // 2) * 2
 
 
 def pad_boxes(boxes: np.ndarray, size: int) -> tuple[jax.Array, jax.Array]:
