@@ -101,6 +101,7 @@ def frame_records(root, frame_id: str, split: str = "training", *, ground_method
                 "n_occluded_self": n_self,
                 "obstacle_fraction": n_obs / total if total else 0.0,
                 "n_overflow": int(out.n_overflow[i]),
+                "n_rays": int(out.n_rays[i]),
                 "ground_z": round(float(gz[i]), 4),
                 "box_bottom_z": round(float(boxes[i, 2] - boxes[i, 5] / 2), 4),
                 "distance": round(float(np.hypot(boxes[i, 0], boxes[i, 1])), 3),

@@ -78,7 +78,6 @@ from occjax.ground import PlaneGround, PolarGround, sector_weights
 from occjax.xla_cpu import any_rows, cumsum, first_true, materialize, min_cols
 
 SOURCE_MEASURED, SOURCE_OBSTACLE, SOURCE_SELF = 0, 1, 2
-_BIG = 2**30  # "no step": larger than any step index
 
 
 @dataclasses.dataclass(frozen=True)
@@ -487,7 +486,8 @@ class RayPool(NamedTuple):
 
 
 def _scan_arrays(scan_xyz, scan_mask, boxes, box_mask, config: OcclusionConfig):
-    """Coordinates, validity, boxes and their constants of the inputs of ``occlude_scan``."""
+    """x, y, z, horizontal range r, distance (N,) f32, valid points (N,) and valid boxes (M,)
+    of the inputs of ``occlude_scan``."""
     xyz = jnp.asarray(scan_xyz, jnp.float32)
     x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     n = x.shape[0]
@@ -518,17 +518,13 @@ def _candidates(scan_xyz, scan_mask, boxes, box_mask, config: OcclusionConfig) -
 def _ray_pool(scan_xyz, scan_mask, boxes, box_mask, ground, cand: Candidates,
               config: OcclusionConfig) -> RayPool:
     x, y, z, r, dist, valid, box_ok = _scan_arrays(scan_xyz, scan_mask, boxes, box_mask, config)
-    n, C = x.shape[0], config.max_pool_rays
+    C = config.max_pool_rays
     boxes = jnp.asarray(boxes, jnp.float32).reshape(-1, 7)
-    # compact the candidates into the pool, in scan order (see _first_true)
+    # compact the candidates into the pool, in scan order
     rank = cand.rank
     is_cand = jnp.diff(rank, prepend=0) > 0
-    target = jnp.where(is_cand & (rank <= C), rank - 1, C)
-    pool_idx = jnp.zeros((C,), jnp.int32).at[target].set(jnp.arange(n, dtype=jnp.int32),
-                                                         mode="drop")
+    pool_idx, pool_ok, _ = first_true(is_cand, C, counts=rank)
     n_pool = jnp.minimum(cand.n_candidates, C)
-    pool_ok = jnp.arange(C) < n_pool
-    pool_idx = jnp.where(pool_ok, pool_idx, 0)
 
     def lost_rays(_):  # only when the pool overflows: the candidates of each box beyond it
         late = rank > C
@@ -737,7 +733,7 @@ def sized_config(config: OcclusionConfig, *, n_candidates=None, pool: RayPool | 
         changes["max_pool_rays"] = _capacity(int(n_candidates), min_pool_rays,
                                              config.max_pool_rays, growth)
     if pool is not None:
-        n_rays, n_steps = jax.device_get((jnp.max(pool.n_rays), jnp.max(pool.n_steps)))
+        n_rays, n_steps = (int(np.max(v)) for v in jax.device_get((pool.n_rays, pool.n_steps)))
         changes["max_rays_per_object"] = _capacity(n_rays, min_rays, config.max_rays_per_object,
                                                    growth)
         changes["max_occluded_per_object"] = _capacity(

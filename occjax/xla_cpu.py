@@ -62,13 +62,14 @@ def materialize(tree, count):
                         lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), tree)
 
 
-def first_true(flags, size: int):
+def first_true(flags, size: int, counts=None):
     """Indices of the first ``size`` True entries of flags (n,), in order.
 
+    ``counts``: ``cumsum(flags)`` where the caller has it already.
     Returns (idx (size,) int32 (0 past the end), valid (size,) bool, count () int32 of all True).
     """
     n = flags.shape[0]
-    rank = cumsum(flags.astype(jnp.int32)) - 1
+    rank = (cumsum(flags.astype(jnp.int32)) if counts is None else counts) - 1
     target = jnp.where(flags & (rank < size), rank, size)
     idx = jnp.zeros((size,), jnp.int32).at[target].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
     count = (rank[-1] + 1).astype(jnp.int32)

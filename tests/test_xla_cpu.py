@@ -27,6 +27,9 @@ def test_first_true_equals_nonzero(size):
     np.testing.assert_array_equal(np.asarray(valid), np.arange(size) < len(ref))
     np.testing.assert_array_equal(np.asarray(idx)[:k], ref[:k])
     assert np.all(np.asarray(idx)[k:] == 0)
+    given = jax.jit(first_true, static_argnums=1)(flags, size, np.cumsum(flags).astype(np.int32))
+    for a, b in zip(given, (idx, valid, count), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.parametrize("cols", [1, 2, 5, 8, 13])
