@@ -1,8 +1,11 @@
 """Shared base of the experiment configs (configs/kitti{7,5}_{occ,raw}.py).
 
-``get_base(num_classes, input_mode, arg)`` builds the whole config; the four experiment files only
-choose the class count (7 or 5) and the input (``'occ'``: 4D x, y, z, o with the occlusion-modelled
-points; ``'raw'``: 3D x, y, z of the measured points only). Presets (``arg``):
+``get_base(num_classes, input_mode, arg)`` builds the whole config; the experiment files only
+choose the class count (7 or 5) and ``config.input``, the one field that says what the network
+sees (``occjax.input_pipeline.INPUT_MODES``: ``'occ'`` 4D x, y, z, o with the occlusion-modelled
+points, the paper; ``'raw'`` 3D x, y, z of the measured points only, plain PointNet; and the
+controls ``raw_box``, ``box_fill``, ``occ_self``, ``occ_obstacle``). The sample, the channels and
+the model's global features all follow from it. Presets (``arg``):
 
 * ``''`` (default, what ``make exp`` runs): CPU preset, about 10 min on 2 CPU cores with the
   synthetic scenes (generation + preprocessing + training + test).
@@ -11,7 +14,7 @@ points; ``'raw'``: 3D x, y, z of the measured points only). Presets (``arg``):
 
 Every number the experiment uses lives here: the ground and occlusion sections hold every field
 of ``occjax.ground.GroundConfig`` / ``occjax.occlusion.OcclusionConfig`` (their defaults), and
-``data.synthetic.scene`` every field of ``occjax.data.synthetic.SceneConfig``.
+``data.synthetic.scene`` every field of ``occjax.synthetic.SceneConfig``.
 """
 
 from __future__ import annotations
@@ -29,18 +32,19 @@ def _fields(cls) -> ml_collections.ConfigDict:
 
 def get_base(num_classes: int, input_mode: str, arg: str = "") -> ml_collections.ConfigDict:
     """The config for ``num_classes`` (7 or 5), ``input_mode`` ('occ' / 'raw'), preset ``arg``."""
-    from occjax.data.synthetic import SceneConfig
     from occjax.ground import GroundConfig
     from occjax.occlusion import OcclusionConfig
+    from occjax.synthetic import SceneConfig
 
     if arg not in PRESETS:
         raise ValueError(f"unknown preset {arg!r}; presets: {', '.join(repr(p) for p in PRESETS)}")
-    if input_mode not in ("occ", "raw"):
-        raise ValueError(f"input_mode must be 'occ' or 'raw', got {input_mode!r}")
-    occ = input_mode == "occ"
+    from occjax.input_pipeline import input_mode as check_input
+
+    check_input(input_mode)
 
     c = ml_collections.ConfigDict()
     c.seed = 0
+    c.input = input_mode  # what the network sees; occjax.input_pipeline.INPUT_MODES
 
     # --- data -------------------------------------------------------------------------------
     c.data = ml_collections.ConfigDict()
@@ -79,17 +83,16 @@ def get_base(num_classes: int, input_mode: str, arg: str = "") -> ml_collections
     c.occlusion.max_occluded_per_object = 262144
     c.sampling = ml_collections.ConfigDict()
     c.sampling.num_points = 128  # points per object fed to the network
-    c.sampling.occluded_fraction = 0.5 if occ else 0.0  # target share of o=1 points
-    c.sampling.measured_only = not occ  # 3D raw input: measured points only
+    c.sampling.occluded_fraction = 0.5  # target share of o=1 points (occ-type inputs)
     c.sampling.seed = 0  # one fixed sample per object, key fold_in(seed, frame, object)
 
     # --- model ---------------------------------------------------------------------------------
     c.model = ml_collections.ConfigDict()
-    c.model.name = "pointnet"
-    c.model.input_dim = 4 if occ else 3
+    c.model.name = "pointnet"  # 'pointnet' | 'dgcnn' (occjax.models.MODELS)
     c.model.width = 0.25
     c.model.dropout_rate = 0.3
     c.model.regularizer_weight = 0.001  # feature-transform orthogonality loss weight
+    c.model.k = 20  # dgcnn only: neighbours of each point
 
     # --- training -----------------------------------------------------------------------------
     c.train = ml_collections.ConfigDict()
@@ -100,7 +103,7 @@ def get_base(num_classes: int, input_mode: str, arg: str = "") -> ml_collections
     c.train.lr_decay_every_samples = 20_000  # PointNet: 200k samples; 0 = constant
     c.train.lr_min = 1e-5
     c.train.class_weighting = "none"  # 'none' | 'inverse' | 'sqrt_inverse'
-    c.train.log_every_steps = 50
+    c.train.host_sync_every_steps = 50  # losses reach the host (and are checked) this often
     c.train.augment = ml_collections.ConfigDict()
     c.train.augment.rotate = True
     c.train.augment.scale_min = 0.9
@@ -129,5 +132,5 @@ def get_base(num_classes: int, input_mode: str, arg: str = "") -> ml_collections
         c.train.epochs = 250
         c.train.lr_decay_every_samples = 200_000
         c.train.class_weighting = "none"
-        c.train.log_every_steps = 200
+        c.train.host_sync_every_steps = 200
     return c

@@ -1,10 +1,20 @@
 """occjax: lidar object classification with explicit occlusion modelling, in JAX/Flax.
 
-The pure-function API (ground, occlusion, sampling) is re-exported here; see the README.
+The pure-function API (ground, occlusion, sampling) and the per-frame functions that join them
+(``occlude_frame``, ``process_frame``) are re-exported here; see the README.
 """
 
 __version__ = "0.1.0"
 
+from occjax.frame import (
+    SAMPLE_MODES,
+    FrameOcclusion,
+    FrameSettings,
+    frame_key,
+    occlude_frame,
+    process_frame,
+    sample_objects,
+)
 from occjax.ground import (
     GroundConfig,
     PlaneGround,
@@ -25,16 +35,17 @@ from occjax.occlusion import (
     candidate_rays,
     occlude_object,
     occlude_scan,
-    occlude_scan_sized,
     occluded_points,
     ray_pool,
     ray_stops,
-    sized_config,
 )
 from occjax.sampling import sample_masked, sample_points
 
 __all__ = [
+    "SAMPLE_MODES",
     "Candidates",
+    "FrameOcclusion",
+    "FrameSettings",
     "GroundConfig",
     "OccludedObject",
     "OcclusionConfig",
@@ -48,15 +59,17 @@ __all__ = [
     "candidate_rays",
     "fit_ground",
     "fit_ground_plane",
+    "frame_key",
     "ground_height",
     "ground_mask",
     "occlude_object",
+    "occlude_frame",
     "occlude_scan",
-    "occlude_scan_sized",
     "occluded_points",
+    "process_frame",
     "ray_pool",
     "ray_stops",
     "sample_masked",
+    "sample_objects",
     "sample_points",
-    "sized_config",
 ]

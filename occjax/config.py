@@ -16,6 +16,7 @@ from __future__ import annotations
 import ast
 import importlib.util
 import json
+import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -29,6 +30,29 @@ _NOT_CONFIGS = {"common", "__init__"}
 
 class ConfigError(ValueError):
     """A config name, file or override is wrong; the message says what and where."""
+
+
+# Fields that older configs held and that now follow from ``config.input`` alone.
+DERIVED = {
+    "model.input_dim": "the input channels follow from input (occ, box_fill, occ_*: 4; raw, "
+                       "raw_box: 3)",
+    "sampling.measured_only": "the sample follows from input (raw, raw_box: measured only)",
+}
+
+
+def upgrade_legacy(data: dict[str, Any]) -> dict[str, Any]:
+    """A config.json of a run made before ``config.input`` existed, with ``input`` set from its
+    ``sampling.measured_only`` / ``model.input_dim`` (which are dropped)."""
+    if "input" in data:
+        return data
+    data = json.loads(json.dumps(data))
+    raw = bool(data.get("sampling", {}).pop("measured_only", False))
+    dim = data.get("model", {}).pop("input_dim", 3 if raw else 4)
+    if raw != (dim == 3):
+        raise ConfigError(f"legacy config: sampling.measured_only={raw} contradicts "
+                          f"model.input_dim={dim}")
+    data["input"] = "raw" if raw else "occ"
+    return data
 
 
 def available_configs(configs_dir: str | os.PathLike = CONFIGS_DIR) -> tuple[str, ...]:
@@ -108,6 +132,9 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str])
         key = key.strip()
         if not sep or not key:
             raise ConfigError(f"override {item!r} is not of the form key.path=value")
+        if key in DERIVED and "input" in config:
+            raise ConfigError(f"override {item!r}: {key} is not a config field: "
+                              f"{DERIVED[key]}; set input=... instead (now {config.input!r})")
         *parents, leaf = key.split(".")
         node = config
         for depth, part in enumerate(parents):
@@ -153,24 +180,133 @@ def to_json_dict(config: ml_collections.ConfigDict) -> dict[str, Any]:
 
 
 def from_json_dict(data: dict[str, Any]) -> ml_collections.ConfigDict:
-    """Inverse of :func:`to_json_dict` (lists stay lists; consumers accept either)."""
-    return ml_collections.ConfigDict(data)
+    """Inverse of :func:`to_json_dict` (lists stay lists; consumers accept either); a legacy
+    config gets its ``input`` (:func:`upgrade_legacy`)."""
+    return ml_collections.ConfigDict(upgrade_legacy(data))
 
 
-def split_overrides(argv: Sequence[str]) -> tuple[list[str], list[str]]:
-    """Separates ``--config.a.b=v`` / ``--set a.b=v`` / ``--set=a.b=v`` items from the rest."""
-    overrides, rest = [], []
-    it = iter(argv)
-    for item in it:
-        if item.startswith("--config.") and "=" in item:
-            overrides.append(item[len("--config.") :])
-        elif item == "--set":
-            value = next(it, None)
-            if value is None:
-                raise ConfigError("--set needs a key.path=value argument")
-            overrides.append(value)
-        elif item.startswith("--set="):
-            overrides.append(item[len("--set=") :])
-        else:
-            rest.append(item)
-    return overrides, rest
+def argument_parser(prog: str, description: str, *, config_required: bool = True):
+    """An argparse parser with the config options every entry point shares: ``--config
+    NAME[:ARG]`` and ``--set key.path=value`` (repeatable; ``--config.key.path=value`` too)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser.add_argument("--config", required=config_required, metavar="NAME[:ARG]",
+                        help="a config in configs/ (e.g. kitti7_occ, kitti7_occ:small) or a .py")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        dest="overrides", help="override a config value (repeatable)")
+    return parser
+
+
+def parse_args(parser, argv: Sequence[str] | None = None):
+    """(argparse namespace, loaded and validated config) of ``argument_parser``'s options;
+    ConfigError for a bad config, name or override."""
+    import sys
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    dotted = [a[len("--config."):] for a in argv if a.startswith("--config.") and "=" in a]
+    args = parser.parse_args([a for a in argv if not (a.startswith("--config.") and "=" in a)])
+    config = load_config(args.config, [*dotted, *args.overrides])
+    validate_config(config)
+    return args, config
+
+
+# (key, kind, low, high): kind 'int' rejects floats and bools; bounds inclusive, None = open.
+RANGES = (
+    ("seed", "int", 0, None),
+    ("data.num_classes", "int", 2, None),
+    ("data.val_fraction", "float", 0.0, 0.9),
+    ("data.test_fraction", "float", 0.0, 0.9),
+    ("data.split_seed", "int", 0, None),
+    ("data.max_train_frames", "int", 0, None),
+    ("data.max_val_frames", "int", 0, None),
+    ("data.max_test_frames", "int", 0, None),
+    ("data.min_points", "int", 0, None),
+    ("data.synthetic.num_frames", "int", 4, None),
+    ("data.synthetic.seed", "int", 0, None),
+    ("sampling.num_points", "int", 1, 65536),
+    ("sampling.occluded_fraction", "float", 0.0, 1.0),
+    ("sampling.seed", "int", 0, None),
+    ("occlusion.step", "float", 1e-3, 100.0),
+    ("occlusion.max_range", "float", 1e-3, None),
+    ("occlusion.min_point_distance", "float", 0.0, None),
+    ("occlusion.self_margin", "float", 0.0, 10.0),
+    ("occlusion.max_pool_rays", "int", 1, None),
+    ("occlusion.max_rays_per_object", "int", 1, None),
+    ("occlusion.max_steps_per_ray", "int", 1, None),
+    ("occlusion.max_occluded_per_object", "int", 1, None),
+    ("occlusion.ground_window", "int", 1, None),
+    ("occlusion.max_long_rays", "int", 1, None),
+    ("model.width", "float", 1e-3, 64.0),
+    ("model.dropout_rate", "float", 0.0, 0.99),
+    ("model.regularizer_weight", "float", 0.0, None),
+    ("model.k", "int", 1, 1024),
+    ("train.epochs", "int", 1, None),
+    ("train.batch_size", "int", 1, None),
+    ("train.lr", "float", 1e-12, 10.0),
+    ("train.lr_decay_rate", "float", 1e-6, 1.0),
+    ("train.lr_decay_every_samples", "int", 0, None),
+    ("train.lr_min", "float", 0.0, 10.0),
+    ("train.host_sync_every_steps", "int", 1, None),
+    ("train.augment.scale_min", "float", 1e-3, None),
+    ("train.augment.scale_max", "float", 1e-3, None),
+    ("train.augment.jitter_sigma", "float", 0.0, 1.0),
+    ("train.augment.jitter_clip", "float", 0.0, 10.0),
+    ("eval.batch_size", "int", 1, None),
+)
+CHOICES = (
+    ("data.source", ("auto", "kitti", "synthetic")),
+    ("data.person_sitting", ("drop", "pedestrian", "misc")),
+    ("data.frame", ("centred", "box")),
+    ("ground_method", ("gp", "plane")),
+    ("train.class_weighting", ("none", "inverse", "sqrt_inverse")),
+)
+
+
+def _lookup(config: ml_collections.ConfigDict, key: str):
+    node = config
+    for part in key.split("."):
+        if not isinstance(node, ml_collections.ConfigDict) or part not in node:
+            return _MISSING
+        node = node[part]
+    return node
+
+
+_MISSING = object()
+
+
+def validate_config(config: ml_collections.ConfigDict) -> None:
+    """Checks every field's type and range before any work starts; ConfigError naming the key,
+    the value and what is allowed. Fields a config does not have are not checked."""
+    from occjax.input_pipeline import INPUT_MODES
+    from occjax.models import MODELS
+
+    if "input" in config and config.input not in INPUT_MODES:
+        raise ConfigError(f"input={config.input!r}: must be one of {', '.join(INPUT_MODES)}")
+    for key in DERIVED:
+        if _lookup(config, key) is not _MISSING and "input" in config:
+            raise ConfigError(f"{key} is set, but {DERIVED[key]}; remove it and set input")
+    name = _lookup(config, "model.name")
+    if name is not _MISSING and name not in MODELS:
+        raise ConfigError(f"model.name={name!r}: must be one of {', '.join(MODELS)}")
+    for key, allowed in CHOICES:
+        value = _lookup(config, key)
+        if value is not _MISSING and value not in allowed:
+            raise ConfigError(f"{key}={value!r}: must be one of {', '.join(allowed)}")
+    for key, kind, low, high in RANGES:
+        value = _lookup(config, key)
+        if value is _MISSING:
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}={value!r}: must be a number ({kind})")
+        if kind == "int" and not isinstance(value, int):
+            raise ConfigError(f"{key}={value!r}: must be an integer")
+        if not math.isfinite(value) or (low is not None and value < low) or (
+                high is not None and value > high):
+            bounds = f"[{low}, {high if high is not None else 'inf'}]"
+            raise ConfigError(f"{key}={value!r}: must lie in {bounds}")
+    pairs = (("train.augment.scale_min", "train.augment.scale_max"), ("train.lr_min", "train.lr"))
+    for lo_key, hi_key in pairs:
+        lo, hi = _lookup(config, lo_key), _lookup(config, hi_key)
+        if lo is not _MISSING and hi is not _MISSING and lo > hi:
+            raise ConfigError(f"{lo_key}={lo!r} exceeds {hi_key}={hi!r}")

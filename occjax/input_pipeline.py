@@ -1,8 +1,10 @@
-"""Batches of preprocessed objects, and on-device augmentation with explicit PRNG keys.
+"""What the network sees: input modes, batches, and on-device augmentation with explicit keys.
 
-The preprocessed objects (see :mod:`occjax.preprocess`) hold a fixed sample of ``P`` points per
-object in the velodyne frame, channels (x, y, z, o) with o = 1 for occlusion-modelled points.
-Here they are
+``config.input`` names one of :data:`INPUT_MODES`; it alone decides which cached sample the
+network reads (``occjax.frame.SAMPLE_MODES``), its channels and whether the box size is given
+(``input_mode``; no other config field encodes it). The preprocessed objects (see
+:mod:`occjax.preprocess`) hold a fixed sample of ``P`` points per object and mode in the velodyne
+frame, channels (x, y, z, o) with o = 1 for occlusion-modelled points. Here they are
 
 * normalised per object (:func:`normalise`): x, y, z relative to the box's geometric centre
   (``frame='centred'``, velodyne axes kept) or in the box frame (``frame='box'``: rotated by
@@ -19,10 +21,45 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Iterator
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class InputMode:
+    """What one value of ``config.input`` feeds the network.
+
+    sample: the cached sample (``occjax.frame.SAMPLE_MODES``). channels: 4 (x, y, z, o) or 3
+    (x, y, z). box_size: the box's (l, w, h) in m go to the classifier head as a global feature.
+    """
+
+    sample: str
+    channels: int
+    box_size: bool = False
+
+    @property
+    def global_dim(self) -> int:
+        return 3 if self.box_size else 0
+
+
+INPUT_MODES = {
+    "occ": InputMode("occ", 4),  # the paper: measured + occluded points, o channel
+    "raw": InputMode("raw", 3),  # plain PointNet: measured points only
+    "raw_box": InputMode("raw", 3, box_size=True),  # measured points + the box's l, w, h
+    "box_fill": InputMode("box_fill", 4),  # o = 1 points uniform in the box, no ray casting
+    "occ_self": InputMode("occ_self", 4),  # only the self-occluded points
+    "occ_obstacle": InputMode("occ_obstacle", 4),  # only the obstacle-occluded points
+}
+
+
+def input_mode(name: str) -> InputMode:
+    """The InputMode of ``config.input``; ValueError naming the valid ones."""
+    if name not in INPUT_MODES:
+        raise ValueError(f"config.input must be one of {', '.join(INPUT_MODES)}, got {name!r}")
+    return INPUT_MODES[name]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,6 +73,8 @@ class Objects:
       occluded: (N,) int8 KITTI occlusion level (0..3).
       frame_ids: (N,) str frame of each object.
       index: (N,) int32 object's index in its frame.
+      globals: (N, G) float32 per-object global features (G = 3: box l, w, h in m, for
+        ``raw_box``; G = 0 otherwise).
     """
 
     points: np.ndarray
@@ -44,6 +83,11 @@ class Objects:
     occluded: np.ndarray
     frame_ids: np.ndarray
     index: np.ndarray
+    globals: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.globals is None:
+            object.__setattr__(self, "globals", np.zeros((len(self.labels), 0), np.float32))
 
     def __len__(self) -> int:
         return int(self.labels.shape[0])
@@ -72,11 +116,26 @@ def normalise(points: np.ndarray, boxes: np.ndarray, frame: str = "centred") -> 
     return out
 
 
-def select_channels(points: np.ndarray, input_dim: int) -> np.ndarray:
-    """(…, 4) -> (…, input_dim): 4 keeps x, y, z, o; 3 drops o."""
-    if input_dim not in (3, 4):
-        raise ValueError(f"model.input_dim must be 3 or 4, got {input_dim}")
-    return points[..., :input_dim]
+def model_inputs(arrays: dict[str, Any], mode: InputMode, *, frame: str = "centred",
+                 min_points: int = 1) -> Objects:
+    """Preprocessed per-object arrays (``occjax.preprocess``) -> the network's Objects.
+
+    Keeps the objects with at least ``min_points`` measured points (the same objects for every
+    input mode), takes the mode's sample, normalises it (``frame``) and keeps its channels.
+    """
+    keep = arrays["n_points"] >= int(min_points)
+    boxes = arrays["box"][keep]
+    points = normalise(arrays[f"points_{mode.sample}"][keep], boxes, frame)
+    return Objects(
+        points=points[..., : mode.channels],
+        mask=arrays[f"mask_{mode.sample}"][keep],
+        labels=arrays["class_id"][keep].astype(np.int32),
+        occluded=arrays["occluded"][keep].astype(np.int8),
+        frame_ids=arrays["frame_id"][keep],
+        index=arrays["index"][keep].astype(np.int32),
+        globals=(boxes[:, 3:6].astype(np.float32) if mode.box_size
+                 else np.zeros((len(boxes), 0), np.float32)),
+    )
 
 
 def num_train_steps(n: int, batch_size: int) -> int:
@@ -87,7 +146,8 @@ def num_train_steps(n: int, batch_size: int) -> int:
 def train_batches(objects: Objects, batch_size: int, seed: int, epoch: int) -> Iterator[dict]:
     """Shuffled full batches for one epoch; the order depends only on (seed, epoch).
 
-    Yields dicts with points (B, P, D) f32, mask (B, P) bool, labels (B,) int32.
+    Yields dicts with points (B, P, D) f32, mask (B, P) bool, globals (B, G) f32, labels (B,)
+    int32.
     """
     n = len(objects)
     if n < batch_size:
@@ -101,6 +161,7 @@ def train_batches(objects: Objects, batch_size: int, seed: int, epoch: int) -> I
         yield {
             "points": objects.points[idx],
             "mask": objects.mask[idx],
+            "globals": objects.globals[idx],
             "labels": objects.labels[idx],
         }
 
@@ -116,6 +177,7 @@ def eval_batches(objects: Objects, batch_size: int) -> Iterator[dict]:
         yield {
             "points": objects.points[idx],
             "mask": objects.mask[idx],
+            "globals": objects.globals[idx],
             "labels": objects.labels[idx],
             "valid": valid,
         }
@@ -138,7 +200,8 @@ class AugmentConfig:
     jitter_clip: float = 0.05
 
 
-def augment(key: jax.Array, points: jax.Array, mask: jax.Array, config: AugmentConfig) -> jax.Array:
+def augment(key: jax.Array, points: jax.Array, mask: jax.Array, config: AugmentConfig,
+            box_size: jax.Array | None = None):
     """Augmented copy of a batch (pure, jit-able).
 
     Args:
@@ -146,12 +209,14 @@ def augment(key: jax.Array, points: jax.Array, mask: jax.Array, config: AugmentC
       points: (B, P, D) f32, D >= 3; channels 0..2 are x, y, z, the rest pass through unchanged.
       mask: (B, P) bool; invalid points are returned unchanged.
       config: which augmentations.
+      box_size: optional (B, G) f32 box sizes (m), scaled with their object.
     Returns:
-      (B, P, D) f32.
+      (B, P, D) f32; with ``box_size``, (points, (B, G) scaled box sizes).
     """
     b = points.shape[0]
     k_rot, k_scale, k_jit = jax.random.split(key, 3)
     xyz = points[..., :3]
+    scale = jnp.ones((b, 1, 1), points.dtype)
     if config.rotate:
         theta = jax.random.uniform(k_rot, (b,), minval=0.0, maxval=2.0 * jnp.pi)
         c, s = jnp.cos(theta)[:, None], jnp.sin(theta)[:, None]
@@ -166,4 +231,7 @@ def augment(key: jax.Array, points: jax.Array, mask: jax.Array, config: AugmentC
         noise = config.jitter_sigma * jax.random.normal(k_jit, xyz.shape)
         xyz = xyz + jnp.clip(noise, -config.jitter_clip, config.jitter_clip)
     xyz = jnp.where(mask[..., None], xyz, points[..., :3])
-    return jnp.concatenate([xyz, points[..., 3:]], axis=-1)
+    out = jnp.concatenate([xyz, points[..., 3:]], axis=-1)
+    if box_size is None:
+        return out
+    return out, box_size * scale[:, 0]

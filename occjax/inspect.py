@@ -26,52 +26,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from occjax.data.dataset import (
-    PaddedScan,
-    frame_objects,
-    list_frames,
-    pad_boxes,
-    pad_scan,
-    padded_count,
-)
-from occjax.data.kitti import load_frame
-from occjax.ground import GroundConfig, fit_ground, fit_ground_plane, ground_height
-from occjax.occlusion import OccludedObject, OcclusionConfig, occlude_scan_sized
+from occjax.data.dataset import frame_objects, list_frames
+from occjax.data.kitti import KittiFormatError, load_frame
+from occjax.frame import FrameSettings, frame_key, occlude_frame
+from occjax.ground import ground_height
+from occjax.occlusion import OccludedObject
 
-DEFAULT_GROUND = GroundConfig()
-DEFAULT_OCCLUSION = OcclusionConfig()
+DEFAULT_SETTINGS = FrameSettings()
 FIELDS = ("frame", "index", "type", "kitti_occluded", "n_points", "n_occluded_obstacle",
           "n_occluded_self", "ground_z", "box_bottom_z")
 
 
-def _scan(points) -> PaddedScan:
-    return points if isinstance(points, PaddedScan) else pad_scan(points)
-
-
-def fit_frame_ground(points, method: str = "gp", config: GroundConfig = DEFAULT_GROUND):
-    """The ground model of one scan ((N, >=3) points or a PaddedScan): ``'gp'`` polar model or
-    ``'plane'`` RANSAC (key 0)."""
-    scan = _scan(points)
-    if method == "gp":
-        return fit_ground(scan.points, scan.mask, config)
-    if method == "plane":
-        return fit_ground_plane(scan.points, scan.mask, jax.random.key(0), config)
-    raise ValueError(f"ground method must be 'gp' or 'plane', got {method!r}")
-
-
-def occlude_frame(points, boxes: np.ndarray, ground,
-                  config: OcclusionConfig = DEFAULT_OCCLUSION) -> OccludedObject:
-    """occlude_scan_sized of one scan ((N, >=3) points or a PaddedScan) with its boxes (M, 7)
-    padded to ``padded_count(M)`` (masked); the result keeps the box padding, its slot count K
-    is sized to the frame."""
-    scan = _scan(points)
-    padded_boxes, box_mask = pad_boxes(boxes, padded_count(len(boxes)))
-    return occlude_scan_sized(scan.points, scan.mask, padded_boxes, box_mask, ground, config)
-
-
-def frame_records(root, frame_id: str, split: str = "training", *, ground_method: str = "gp",
-                  config: OcclusionConfig = DEFAULT_OCCLUSION, keep: bool = False):
-    """Records (dicts with FIELDS and a few more) of one frame's objects, in label order.
+def frame_records(root, frame_id: str, split: str = "training", *,
+                  settings: FrameSettings = DEFAULT_SETTINGS, keep: bool = False):
+    """Records (dicts with FIELDS and a few more) of one frame's objects, in label order, from
+    ``occjax.frame.occlude_frame`` (the training path's ground and occlusion).
 
     With ``keep``, also returns the frame's points, boxes and OccludedObject (for plots).
     """
@@ -81,10 +50,9 @@ def frame_records(root, frame_id: str, split: str = "training", *, ground_method
     records = []
     out = None
     if objects:
-        scan = pad_scan(frame.points)
-        ground = fit_frame_ground(scan, ground_method)
-        out = jax.device_get(occlude_frame(scan, boxes, ground, config))
-        gz = np.asarray(ground_height(ground, jnp.asarray(boxes[:, :2])), np.float64)
+        occ = occlude_frame(frame.points, boxes, settings, frame_key(settings.seed, frame_id))
+        out = jax.device_get(occ.objects)
+        gz = np.asarray(ground_height(occ.ground, jnp.asarray(boxes[:, :2])), np.float64)
         for i, obj in enumerate(objects):
             n_meas, n_obs, n_self = (
                 int(v[i]) for v in (out.n_measured, out.n_obstacle, out.n_self)
@@ -203,11 +171,10 @@ def plot_object(path: Path, points: np.ndarray, box: np.ndarray, obj: OccludedOb
 
 
 def iter_records(root, frames: Sequence[str], split: str, plot_dir: Path | None,
-                 ground_method: str = "gp",
-                 config: OcclusionConfig = DEFAULT_OCCLUSION) -> Iterator[dict]:
+                 settings: FrameSettings = DEFAULT_SETTINGS) -> Iterator[dict]:
     for frame_id in frames:
-        records, (points, boxes, out) = frame_records(root, frame_id, split, config=config,
-                                                       ground_method=ground_method, keep=True)
+        records, (points, boxes, out) = frame_records(root, frame_id, split, settings=settings,
+                                                       keep=True)
         for i, rec in enumerate(records):
             if plot_dir is not None:
                 title = (f"{rec['frame']} #{rec['index']} {rec['type']} (KITTI occluded "
@@ -226,20 +193,39 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     parser.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write PNGs here")
     parser.add_argument("--ground", choices=("gp", "plane"), default="gp")
-    parser.add_argument("--self-margin", type=float, default=DEFAULT_OCCLUSION.self_margin,
+    parser.add_argument("--self-margin", type=float,
+                        default=DEFAULT_SETTINGS.occlusion.self_margin,
                         metavar="M", help="rays through points within M m of a box self-occlude "
                         "(default %(default)s; 0: the paper's literal split)")
     args = parser.parse_args(argv)
-    config = dataclasses.replace(DEFAULT_OCCLUSION, self_margin=args.self_margin)
-    frames = ([f"{int(f):06d}" for f in args.frames] if args.frames
-              else list(list_frames(args.root, args.split)))
+    try:
+        occlusion = dataclasses.replace(DEFAULT_SETTINGS.occlusion, self_margin=args.self_margin)
+        settings = dataclasses.replace(DEFAULT_SETTINGS, occlusion=occlusion,
+                                       ground_method=args.ground)
+        frames = ([f"{int(f):06d}" for f in args.frames] if args.frames
+                  else list(list_frames(args.root, args.split)))
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if not frames:
+        print(f"error: no frames under {Path(args.root) / args.split / 'velodyne'}",
+              file=sys.stderr)
+        return 1
     if args.plot is not None:
         args.plot.mkdir(parents=True, exist_ok=True)
+    try:
+        return _print_records(args, frames, settings)
+    except (KittiFormatError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+
+
+def _print_records(args, frames: Sequence[str], settings: FrameSettings) -> int:
     records = []
     if not args.json:
         print(f"{'frame':6s} {'idx':>3s} {'type':14s} {'occ':>3s} {'dist':>6s} {'points':>7s} "
               f"{'obstacle':>8s} {'self':>7s} {'frac':>5s} {'ground_z':>8s} {'bottom_z':>8s}")
-    for rec in iter_records(args.root, frames, args.split, args.plot, args.ground, config):
+    for rec in iter_records(args.root, frames, args.split, args.plot, settings):
         records.append(rec)
         if args.json:
             print(json.dumps(rec), flush=True)

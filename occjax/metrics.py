@@ -134,3 +134,49 @@ def classification_report(
         by_level = accuracy_by_occlusion(labels, preds, occluded, num_classes)
         report["by_occlusion"] = {str(k): v for k, v in by_level.items()}
     return nan_to_none(report)
+
+
+# ------------------------------------------------------------------------------------ tables
+
+
+def run_class_names(num_classes: int) -> tuple[str, ...]:
+    """The paper's names for 7 or 5 classes; 'class0'.. for other counts (in-memory tests)."""
+    from occjax.data.classes import class_names
+
+    if num_classes in (5, 7):
+        return class_names(num_classes)
+    return tuple(f"class{i}" for i in range(num_classes))
+
+
+def fmt(x: float | None) -> str:
+    """A 3-decimal accuracy, 'n/a' for None."""
+    return "  n/a" if x is None else f"{x:.3f}"
+
+
+def summary_table(results: dict, workdir) -> str:
+    """Human-readable summary of a run's results.json."""
+    test = results["test"]
+    names = results["class_names"]
+    rows = [
+        f"\n== {results['config']} on {results['data']['source']} data ({results['data']['root']})",
+        "objects: " + ", ".join(f"{k} {v}" for k, v in results["num_objects"].items()),
+        f"best epoch {results['best_epoch']} (val mean-class acc "
+        f"{fmt(results['best_val_mean_class_accuracy'])})",
+        f"test overall accuracy     {fmt(test['overall_accuracy'])}",
+        f"test mean class accuracy  {fmt(test['mean_class_accuracy'])}",
+        f"majority-class share      {fmt(results['majority_class_share'])}",
+        "",
+        f"{'class':12s} {'count':>6s} {'share':>6s} {'acc':>6s}",
+    ]
+    for n in names:
+        rows.append(f"{n:12s} {test['class_counts'][n]:6d} {test['class_shares'][n]:6.3f} "
+                    f"{fmt(test['per_class_accuracy'][n]):>6s}")
+    rows.append("")
+    rows.append(f"{'occlusion':12s} {'count':>6s} {'acc':>6s} {'mean-cls':>8s}")
+    for level, v in test.get("by_occlusion", {}).items():
+        rows.append(f"{level:12s} {v['count']:6d} {fmt(v['overall_accuracy']):>6s} "
+                    f"{fmt(v['mean_class_accuracy']):>8s}")
+    rows.append("")
+    rows.append(f"outputs in {workdir}/: config.json metrics.jsonl results.json "
+                "confusion_matrix.png per_class_accuracy.png checkpoints/")
+    return "\n".join(rows)

@@ -45,8 +45,9 @@ How it is computed (never by marching whole rays):
 These are three public, jitted stages: ``candidate_rays`` (1), ``ray_pool`` (2-3, its ``RayPool``
 also holds each box's needs) and ``occluded_points`` (4); ``occlude_scan`` is the three in one
 pure fixed-shape function. Fixed capacities cost the same whatever a scan holds, so the
-host-side ``occlude_scan_sized`` reads the needs between the stages and runs each with
-capacities cut to the scan (``sized_config``; same counts and points, fewer masked slots).
+host-side ``occjax.frame.occlude_frame`` (what training, inspection and the benchmark run)
+reads the needs between the stages and runs each with capacities cut to the scan on a short
+ladder of sizes (same counts and points, fewer masked slots).
 
 Fixed capacities never truncate silently: rays that do not fit the pool or a box's ray capacity,
 steps of one ray beyond ``max_steps_per_ray`` and occluded points beyond the per-object capacity
@@ -72,7 +73,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from occjax.ground import PlaneGround, PolarGround, sector_weights
 from occjax.xla_cpu import any_rows, cumsum, first_true, materialize, min_cols
@@ -126,15 +126,16 @@ class OcclusionConfig:
             raise ValueError(f"OcclusionConfig.max_range must be > 0 m, got {self.max_range}")
         if not self.self_margin >= 0:
             raise ValueError(f"OcclusionConfig.self_margin must be >= 0 m, got {self.self_margin}")
-        for name in ("max_pool_rays", "max_rays_per_object", "max_steps_per_ray",
-                     "max_occluded_per_object", "ground_window", "max_long_rays"):
+        for name in (
+            "max_pool_rays",
+            "max_rays_per_object",
+            "max_steps_per_ray",
+            "max_occluded_per_object",
+            "ground_window",
+            "max_long_rays",
+        ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"OcclusionConfig.{name} must be >= 1, got {getattr(self, name)}")
-
-    @property
-    def num_slots(self) -> int:
-        """K: point slots per object (rays + occluded points)."""
-        return self.max_rays_per_object + self.max_occluded_per_object
 
 
 class OccludedObject(NamedTuple):
@@ -217,13 +218,26 @@ def _box_constants(boxes) -> _Boxes:
     all_az = around | (d2 - d1 >= jnp.pi - 1e-3)
     tol = 1e-3  # m
     return _Boxes(
-        cx=cx, cy=cy, cz=cz, hl=hl, hw=hw, hh=hh, c=c, s=s, ox=ox, oy=oy, oz=oz,
-        u1x=ucx * jnp.cos(d1) - ucy * jnp.sin(d1), u1y=ucx * jnp.sin(d1) + ucy * jnp.cos(d1),
-        u2x=ucx * jnp.cos(d2) - ucy * jnp.sin(d2), u2y=ucx * jnp.sin(d2) + ucy * jnp.cos(d2),
+        cx=cx,
+        cy=cy,
+        cz=cz,
+        hl=hl,
+        hw=hw,
+        hh=hh,
+        c=c,
+        s=s,
+        ox=ox,
+        oy=oy,
+        oz=oz,
+        u1x=ucx * jnp.cos(d1) - ucy * jnp.sin(d1),
+        u1y=ucx * jnp.sin(d1) + ucy * jnp.cos(d1),
+        u2x=ucx * jnp.cos(d2) - ucy * jnp.sin(d2),
+        u2y=ucx * jnp.sin(d2) + ucy * jnp.cos(d2),
         all_az=all_az,
         r_min=jnp.maximum(jnp.hypot(dx, dy) - tol, 0.0),
         r_max=jnp.max(jnp.hypot(kx, ky), axis=1) + tol,
-        z_bot=cz - hh - tol, z_top=cz + hh + tol,
+        z_bot=cz - hh - tol,
+        z_top=cz + hh + tol,
     )
 
 
@@ -233,8 +247,11 @@ def _inside(bx: _Boxes, x, y, z, margin: float = 0.0):
     rx, ry, rz = x - bx.cx, y - bx.cy, z - bx.cz
     u = bx.c * rx + bx.s * ry
     v = -bx.s * rx + bx.c * ry
-    return ((jnp.abs(u) <= bx.hl + margin) & (jnp.abs(v) <= bx.hw + margin)
-            & (jnp.abs(rz) <= bx.hh + margin))
+    return (
+        (jnp.abs(u) <= bx.hl + margin)
+        & (jnp.abs(v) <= bx.hw + margin)
+        & (jnp.abs(rz) <= bx.hh + margin)
+    )
 
 
 def _coarse(bx: _Boxes, x, y, z, r):
@@ -359,8 +376,14 @@ def _polar_first_below(pieces: _PolarPieces, x, y, z, dist, step, start, width: 
     rho = jnp.sqrt(x * x + y * y) / dist  # dr / dt
     inv_rho = jnp.where(rho > 0, 1.0 / jnp.where(rho > 0, rho, 1.0), jnp.inf)[:, None]
     t_knots = jnp.where(kn == 0, 0.0, kn * inv_rho)
-    k = _first_below_linear((z / dist)[:, None] - sl * rho[:, None], ic, t_knots[:, :-1],
-                            t_knots[:, 1:], dist[:, None], step)
+    k = _first_below_linear(
+        (z / dist)[:, None] - sl * rho[:, None],
+        ic,
+        t_knots[:, :-1],
+        t_knots[:, 1:],
+        dist[:, None],
+        step,
+    )
     return min_cols(k)
 
 
@@ -406,7 +429,7 @@ def _cut(k_ground, dist, config: OcclusionConfig):
     return jnp.clip(jnp.minimum(k_ground - 1.0, k_range), 0.0, 2.0**30)
 
 
-def _pool_stops(ground, px, py, pz, pd, first, last, ok, config: OcclusionConfig):
+def _pool_stops(ground, px, py, pz, dist, first, last, ok, config: OcclusionConfig):
     """Last valid step (C,) f32 of the pooled rays, and (M, C) bool: unresolved (overflow).
 
     Only the steps up to each ray's last in-box step (any box) matter. For the polar model the
@@ -417,33 +440,34 @@ def _pool_stops(ground, px, py, pz, pd, first, last, ok, config: OcclusionConfig
     step = config.step
     no = jnp.zeros(first.shape, bool)
     if not isinstance(ground, PolarGround):
-        return _cut(_first_below_full(ground, px, py, pz, pd, step), pd, config), no
-    W, CL = config.ground_window, config.max_long_rays
-    pieces = _polar_pieces(ground, W)
-    n_pieces = pieces.table.shape[1] - W
-    rho = jnp.sqrt(px * px + py * py) / pd
-    r_first = rho * (pd + step)
+        return _cut(_first_below_full(ground, px, py, pz, dist, step), dist, config), no
+    window, long_cap = config.ground_window, config.max_long_rays
+    pieces = _polar_pieces(ground, window)
+    n_pieces = pieces.table.shape[1] - window
+    rho = jnp.sqrt(px * px + py * py) / dist
+    r_first = rho * (dist + step)
     start = jnp.searchsorted(pieces.knots[: n_pieces + 1], r_first, side="right") - 1
     start = jnp.clip(start, 0, n_pieces - 1).astype(jnp.int32)
-    k_win = materialize(_polar_first_below(pieces, px, py, pz, pd, step, start, W), start[0])
-    r_end = pieces.knots[start + W]  # ranges the window covers: [.., r_end)
-    beyond = ok & (first <= last) & (rho * (pd + last * step) >= r_end) & jnp.isinf(k_win)
+    k_win = materialize(_polar_first_below(pieces, px, py, pz, dist, step, start, window), start[0])
+    r_end = pieces.knots[start + window]  # ranges the window covers: [.., r_end)
+    beyond = ok & (first <= last) & (rho * (dist + last * step) >= r_end) & jnp.isinf(k_win)
     long_any = any_rows(beyond)
 
     def solve_long(size):  # the first `size` long rays get all pieces
         def solve(k_win):
             idx, long_ok, _ = first_true(long_any, size)
-            k_long = _first_below_full(ground, px[idx], py[idx], pz[idx], pd[idx], step)
+            k_long = _first_below_full(ground, px[idx], py[idx], pz[idx], dist[idx], step)
             return k_win.at[jnp.where(long_ok, idx, first.shape[1])].set(k_long, mode="drop")
+
         return solve
 
     # few rays are long (far occluders): solve them at the smallest size that holds them all
-    sizes = sorted({min(s, CL) for s in (64, 512)} | {CL})
+    sizes = sorted({min(s, long_cap) for s in (64, 512)} | {long_cap})
     n_long = jnp.sum(long_any.astype(jnp.int32))
     branch = jnp.searchsorted(jnp.asarray(sizes[:-1], jnp.int32), n_long, side="left")
     k = jax.lax.switch(branch, [solve_long(s) for s in sizes], k_win)
-    unresolved = long_any & (cumsum(long_any.astype(jnp.int32)) > CL)
-    return _cut(k, pd, config), beyond & unresolved[None, :]
+    unresolved = long_any & (cumsum(long_any.astype(jnp.int32)) > long_cap)
+    return _cut(k, dist, config), beyond & unresolved[None, :]
 
 
 # ------------------------------------------------------------------------------------ rays
@@ -515,42 +539,52 @@ def _candidates(scan_xyz, scan_mask, boxes, box_mask, config: OcclusionConfig) -
     return Candidates(rank=rank, n_candidates=rank[-1])
 
 
-def _ray_pool(scan_xyz, scan_mask, boxes, box_mask, ground, cand: Candidates,
-              config: OcclusionConfig) -> RayPool:
+def _ray_pool(
+    scan_xyz, scan_mask, boxes, box_mask, ground, cand: Candidates, config: OcclusionConfig
+) -> RayPool:
     x, y, z, r, dist, valid, box_ok = _scan_arrays(scan_xyz, scan_mask, boxes, box_mask, config)
-    C = config.max_pool_rays
+    pool_size = config.max_pool_rays
     boxes = jnp.asarray(boxes, jnp.float32).reshape(-1, 7)
     # compact the candidates into the pool, in scan order
     rank = cand.rank
     is_cand = jnp.diff(rank, prepend=0) > 0
-    pool_idx, pool_ok, _ = first_true(is_cand, C, counts=rank)
-    n_pool = jnp.minimum(cand.n_candidates, C)
+    pool_idx, pool_ok, _ = first_true(is_cand, pool_size, counts=rank)
+    n_pool = jnp.minimum(cand.n_candidates, pool_size)
 
     def lost_rays(_):  # only when the pool overflows: the candidates of each box beyond it
-        late = rank > C
+        late = rank > pool_size
         coarse = _coarse_rows(x, y, z, r, valid, boxes, box_ok)
         return jnp.sum(coarse & late, axis=1).astype(jnp.int32)
 
-    n_lost = jax.lax.cond(cand.n_candidates > C, lost_rays,
-                          lambda _: jnp.zeros(boxes.shape[:1], jnp.int32), None)
+    n_lost = jax.lax.cond(
+        cand.n_candidates > pool_size,
+        lost_rays,
+        lambda _: jnp.zeros(boxes.shape[:1], jnp.int32),
+        None,
+    )
     table = jnp.stack([x, y, z, config.step / jnp.where(valid, dist, 1.0)], axis=1)
     pool = jnp.where(pool_ok[:, None], table[pool_idx], jnp.array([0.0, 0.0, 0.0, 1.0]))
-    px, py, pz, sod = pool[:, 0], pool[:, 1], pool[:, 2], pool[:, 3]
-    pd = config.step / sod
+    px, py, pz, step_over_dist = pool[:, 0], pool[:, 1], pool[:, 2], pool[:, 3]
+    pdist = config.step / step_over_dist
     ok = pool_ok & box_ok[:, None]
     col = jax.tree_util.tree_map(lambda v: v[:, None], _box_constants(boxes))
-    inside_p = _inside(col, px, py, pz) & ok  # (M, C)
+    inside_p = _inside(col, px, py, pz) & ok  # (M, pool_size)
     near_p = (_inside(col, px, py, pz, config.self_margin) & ok) | inside_p
-    first, last = _step_range(col, px, py, pz, sod)
+    first, last = _step_range(col, px, py, pz, step_over_dist)
     last = jnp.where(ok, last, -1.0)
     inside_p, near_p, first, last = materialize((inside_p, near_p, first, last), n_pool)
-    stop, unresolved = _pool_stops(ground, px, py, pz, pd, first, last, ok, config)
+    stop, unresolved = _pool_stops(ground, px, py, pz, pdist, first, last, ok, config)
     last = materialize(jnp.where(unresolved, -1.0, jnp.minimum(last, stop)), n_pool)
     n_lost = n_lost + jnp.sum(unresolved, axis=1).astype(jnp.int32)
     has_steps = first <= last
     steps = jnp.where(has_steps, jnp.minimum(last - first + 1.0, config.max_steps_per_ray), 0.0)
     return RayPool(
-        rays=pool, inside=inside_p, near=near_p, first=first, last=last, n_lost=n_lost,
+        rays=pool,
+        inside=inside_p,
+        near=near_p,
+        first=first,
+        last=last,
+        n_lost=n_lost,
         n_rays=jnp.sum(inside_p | has_steps, axis=1).astype(jnp.int32),
         n_steps=jnp.sum(steps.astype(jnp.int32), axis=1),
     )
@@ -569,46 +603,64 @@ def _rows(table, idx):
 
 
 def _objects(pool: RayPool, config: OcclusionConfig) -> OccludedObject:
-    """Every box's OccludedObject from its rows of the pool (leading axis M; see the layout in
+    """Every box's OccludedObject from its rows of the pool (leading axis n_boxes; see the layout in
     the module docstring). Written for the whole batch of boxes at once rather than vmapped:
     XLA:CPU runs the flat forms of the scans and gathers here several times faster."""
-    R, S, KO = config.max_rays_per_object, config.max_steps_per_ray, config.max_occluded_per_object
-    M, C = pool.inside.shape
+    n_ray_slots, max_steps = config.max_rays_per_object, config.max_steps_per_ray
+    n_occ_slots = config.max_occluded_per_object
+    n_boxes, pool_size = pool.inside.shape
     f32, i32 = jnp.float32, jnp.int32
-    rows = jnp.arange(M, dtype=i32)[:, None]
+    rows = jnp.arange(n_boxes, dtype=i32)[:, None]
 
-    # the box's rays (P in the box, or some step in it), first R of them in pool order
+    # the box's rays (P in the box, or some step in it), first n_ray_slots of them in pool order
     has_steps = pool.first <= pool.last
     flags = pool.inside | has_steps
-    rank = cumsum(flags.astype(i32), axis=1) - 1  # (M, C)
+    rank = cumsum(flags.astype(i32), axis=1) - 1  # (n_boxes, pool_size)
     n_cand = rank[:, -1] + 1
-    target = jnp.where(flags & (rank < R), rows * R + rank, M * R)
-    idx = jnp.zeros((M * R,), i32).at[target.reshape(-1)].set(
-        jnp.tile(jnp.arange(C, dtype=i32), M), mode="drop").reshape(M, R)
-    ray_ok = jnp.arange(R, dtype=i32)[None] < n_cand[:, None]
+    target = jnp.where(
+        flags & (rank < n_ray_slots), rows * n_ray_slots + rank, n_boxes * n_ray_slots
+    )
+    idx = (
+        jnp.zeros((n_boxes * n_ray_slots,), i32)
+        .at[target.reshape(-1)]
+        .set(jnp.tile(jnp.arange(pool_size, dtype=i32), n_boxes), mode="drop")
+        .reshape(n_boxes, n_ray_slots)
+    )
+    ray_ok = jnp.arange(n_ray_slots, dtype=i32)[None] < n_cand[:, None]
     idx = jnp.where(ray_ok, idx, 0)
     count = jnp.where(has_steps, pool.last - pool.first + 1.0, 0.0)
-    per_box = jnp.stack([pool.first, count, pool.inside.astype(f32), pool.near.astype(f32)],
-                        axis=-1)  # (M, C, 4)
-    rays = jnp.concatenate([pool.rays[idx], _rows(per_box, idx)], axis=-1)  # (M, R, 8)
+    per_box = jnp.stack(
+        [pool.first, count, pool.inside.astype(f32), pool.near.astype(f32)], axis=-1
+    )  # (n_boxes, pool_size, 4)
+    rays = jnp.concatenate(
+        [pool.rays[idx], _rows(per_box, idx)], axis=-1
+    )  # (n_boxes, n_ray_slots, 8)
     rays = materialize(jnp.where(ray_ok[..., None], rays, 0.0), n_cand[0])
     meas = (rays[..., 6] > 0) & ray_ok  # P in the box: a measured point
     self_ray = (rays[..., 7] > 0) & ray_ok  # P in the grown box: its occluded points are self
     count = rays[..., 5].astype(i32)
-    kept = jnp.minimum(count, S)
+    kept = jnp.minimum(count, max_steps)
 
     # pack the occluded points: slot j -> ray r with offset[r] <= j < offset[r] + kept[r]
     end = cumsum(kept, axis=1)
     offset = end - kept
     total = end[:, -1]
-    marks = jnp.zeros((M * KO,), i32).at[
-        jnp.where(offset < KO, rows * KO + offset, M * KO).reshape(-1)
-    ].add(1, mode="drop").reshape(M, KO)
-    ray = jnp.clip(cumsum(marks, axis=1) - 1, 0, R - 1)  # (M, KO)
-    info = jnp.concatenate([rays[..., :5], offset.astype(f32)[..., None],
-                            self_ray.astype(f32)[..., None]], axis=-1)  # (M, R, 7)
-    per_slot = materialize(_rows(info, ray), total[0])  # (M, KO, 7)
-    j = jnp.arange(KO, dtype=i32)[None]
+    marks = (
+        jnp.zeros((n_boxes * n_occ_slots,), i32)
+        .at[
+            jnp.where(
+                offset < n_occ_slots, rows * n_occ_slots + offset, n_boxes * n_occ_slots
+            ).reshape(-1)
+        ]
+        .add(1, mode="drop")
+        .reshape(n_boxes, n_occ_slots)
+    )
+    ray = jnp.clip(cumsum(marks, axis=1) - 1, 0, n_ray_slots - 1)  # (n_boxes, n_occ_slots)
+    info = jnp.concatenate(
+        [rays[..., :5], offset.astype(f32)[..., None], self_ray.astype(f32)[..., None]], axis=-1
+    )  # (n_boxes, n_ray_slots, 7)
+    per_slot = materialize(_rows(info, ray), total[0])  # (n_boxes, n_occ_slots, 7)
+    j = jnp.arange(n_occ_slots, dtype=i32)[None]
     k = per_slot[..., 4] + (j.astype(f32) - per_slot[..., 5])
     lam = _lam(k, per_slot[..., 3])
     occ_ok = j < total[:, None]
@@ -616,16 +668,22 @@ def _objects(pool: RayPool, config: OcclusionConfig) -> OccludedObject:
     occ_src = jnp.where(occ_ok, jnp.where(per_slot[..., 6] > 0, SOURCE_SELF, SOURCE_OBSTACLE), 0)
 
     meas_pts = jnp.where(meas[..., None], rays[..., :3], 0.0)
-    in_cap = jnp.clip(KO - offset, 0, kept)  # of each ray's points, those within the capacity
+    in_cap = jnp.clip(
+        n_occ_slots - offset, 0, kept
+    )  # of each ray's points, those within the capacity
     n_self = jnp.sum(jnp.where(self_ray, in_cap, 0), axis=1)
     n_obstacle = jnp.sum(jnp.where(self_ray, 0, in_cap), axis=1)
-    dropped_rays = jnp.maximum(n_cand - R, 0) + pool.n_lost
+    dropped_rays = jnp.maximum(n_cand - n_ray_slots, 0) + pool.n_lost
     dropped_steps = jnp.sum(count - kept, axis=1)
-    dropped_points = jnp.maximum(total - KO, 0)
-    o = jnp.concatenate([jnp.zeros((M, R, 1), f32), occ_ok.astype(f32)[..., None]], axis=1)
+    dropped_points = jnp.maximum(total - n_occ_slots, 0)
+    o = jnp.concatenate(
+        [jnp.zeros((n_boxes, n_ray_slots, 1), f32), occ_ok.astype(f32)[..., None]], axis=1
+    )
     return OccludedObject(
         points=jnp.concatenate([jnp.concatenate([meas_pts, occ_pts], axis=1), o], axis=-1),
-        source=jnp.concatenate([jnp.zeros((M, R), jnp.int8), occ_src.astype(jnp.int8)], axis=1),
+        source=jnp.concatenate(
+            [jnp.zeros((n_boxes, n_ray_slots), jnp.int8), occ_src.astype(jnp.int8)], axis=1
+        ),
         mask=jnp.concatenate([meas, occ_ok], axis=1),
         n_measured=jnp.sum(meas, axis=1).astype(i32),
         n_obstacle=n_obstacle.astype(i32),
@@ -642,8 +700,9 @@ def _objects(pool: RayPool, config: OcclusionConfig) -> OccludedObject:
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def candidate_rays(scan_xyz, scan_mask, boxes, box_mask,
-                   config: OcclusionConfig = OcclusionConfig()) -> Candidates:
+def candidate_rays(
+    scan_xyz, scan_mask, boxes, box_mask, config: OcclusionConfig = OcclusionConfig()
+) -> Candidates:
     """Stage 1 of ``occlude_scan``: which points cast a ray that can reach some box.
 
     A cheap conservative test per (box, point): P's azimuth lies in the wedge of the box footprint
@@ -655,8 +714,15 @@ def candidate_rays(scan_xyz, scan_mask, boxes, box_mask,
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def ray_pool(scan_xyz, scan_mask, boxes, box_mask, ground, candidates: Candidates,
-             config: OcclusionConfig = OcclusionConfig()) -> RayPool:
+def ray_pool(
+    scan_xyz,
+    scan_mask,
+    boxes,
+    box_mask,
+    ground,
+    candidates: Candidates,
+    config: OcclusionConfig = OcclusionConfig(),
+) -> RayPool:
     """Stage 2 of ``occlude_scan``: the first ``max_pool_rays`` candidates and, per box, their
     exact in-box step ranges cut at the ground (``candidates`` from ``candidate_rays`` on the
     same inputs). The pool's ``n_rays`` and ``n_steps`` are the per-object capacities
@@ -672,13 +738,14 @@ def occluded_points(pool: RayPool, config: OcclusionConfig = OcclusionConfig()) 
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def occlude_scan(scan_xyz, scan_mask, boxes, box_mask, ground,
-                 config: OcclusionConfig = OcclusionConfig()) -> OccludedObject:
+def occlude_scan(
+    scan_xyz, scan_mask, boxes, box_mask, ground, config: OcclusionConfig = OcclusionConfig()
+) -> OccludedObject:
     """Measured and occluded points of every box of one scan.
 
     The three stages ``candidate_rays`` -> ``ray_pool`` -> ``occluded_points`` in one pure,
-    fixed-shape function (every capacity from ``config``). ``occlude_scan_sized`` runs the same
-    stages with capacities sized to the scan.
+    fixed-shape function (every capacity from ``config``). ``occjax.frame.occlude_frame`` runs
+    the same stages with capacities sized to the scan.
 
     Args:
       scan_xyz: (N, >=3) scan points, velodyne frame, m (columns beyond 3 are ignored).
@@ -696,8 +763,9 @@ def occlude_scan(scan_xyz, scan_mask, boxes, box_mask, ground,
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def occlude_object(scan_xyz, scan_mask, box, ground,
-                   config: OcclusionConfig = OcclusionConfig()) -> OccludedObject:
+def occlude_object(
+    scan_xyz, scan_mask, box, ground, config: OcclusionConfig = OcclusionConfig()
+) -> OccludedObject:
     """Measured and occluded points of one box (7,); vmap over boxes for many.
 
     The same computation as ``occlude_scan`` with one box (and its own pool of candidate rays),
@@ -706,53 +774,3 @@ def occlude_object(scan_xyz, scan_mask, box, ground,
     """
     out = occlude_scan(scan_xyz, scan_mask, jnp.asarray(box)[None], None, ground, config)
     return jax.tree_util.tree_map(lambda v: v[0], out)
-
-
-def _capacity(need: int, floor: int, cap: int, growth: float) -> int:
-    """The smallest size ``floor * growth^k`` (rounded up to a multiple of 256) >= need, at most
-    ``cap``."""
-    need, size = int(need), int(floor)
-    while size < need and size < cap:
-        size = -(-int(np.ceil(size * growth)) // 256) * 256
-    return min(int(cap), size)
-
-
-def sized_config(config: OcclusionConfig, *, n_candidates=None, pool: RayPool | None = None,
-                 growth: float = 2**0.5, min_pool_rays: int = 1024, min_rays: int = 256,
-                 min_occluded: int = 1024) -> OcclusionConfig:
-    """``config`` with capacities cut to what one scan needs (host-side).
-
-    ``n_candidates`` (from ``Candidates``) sizes ``max_pool_rays``; ``pool`` (a ``RayPool``) sizes
-    ``max_rays_per_object`` and ``max_occluded_per_object`` by its largest box. Sizes grow from
-    the ``min_*`` floors by ``growth`` (sqrt 2: 1024, 1536, 2048, 3072, ...; a larger growth
-    compiles fewer shapes and wastes more); the capacities of ``config`` stay the upper bounds
-    (a need beyond them overflows, counted as ever).
-    """
-    changes = {}
-    if n_candidates is not None:
-        changes["max_pool_rays"] = _capacity(int(n_candidates), min_pool_rays,
-                                             config.max_pool_rays, growth)
-    if pool is not None:
-        n_rays, n_steps = (int(np.max(v)) for v in jax.device_get((pool.n_rays, pool.n_steps)))
-        changes["max_rays_per_object"] = _capacity(n_rays, min_rays, config.max_rays_per_object,
-                                                   growth)
-        changes["max_occluded_per_object"] = _capacity(
-            n_steps, min_occluded, config.max_occluded_per_object, growth)
-    return dataclasses.replace(config, **changes)
-
-
-def occlude_scan_sized(scan_xyz, scan_mask, boxes, box_mask, ground,
-                       config: OcclusionConfig = OcclusionConfig()) -> OccludedObject:
-    """``occlude_scan`` with the capacities of each stage sized to this scan (host-side).
-
-    The stages run as three jitted calls; between them the host reads the scan's needs (two
-    scalars) and picks capacities with ``sized_config`` (bounded by ``config``),
-    so a scan with small objects costs little while the bounds stay generous. The counts and
-    points are those of ``occlude_scan`` with ``config``; only the number of (masked) slots
-    ``K`` of the result differs. Not jit-able itself (it reads the needs); use ``occlude_scan``
-    inside a jitted pipeline.
-    """
-    cand = candidate_rays(scan_xyz, scan_mask, boxes, box_mask, config)
-    pool_config = sized_config(config, n_candidates=jax.device_get(cand.n_candidates))
-    pool = ray_pool(scan_xyz, scan_mask, boxes, box_mask, ground, cand, pool_config)
-    return occluded_points(pool, sized_config(pool_config, pool=pool))

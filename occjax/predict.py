@@ -12,86 +12,132 @@ probability, and the runner-up.
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
 
 from occjax import config as config_lib
-from occjax import input_pipeline, preprocess, train
+from occjax import input_pipeline, metrics, train
+from occjax.checkpoints import Checkpoints
 from occjax.data.kitti import Frame, load_frame, read_labels
+from occjax.datasets import frame_settings
+from occjax.frame import process_frame
 
 
-def load_trained(workdir: str | Path):
-    """(config, eval function, state) of a workdir's best checkpoint (single device)."""
+class Trained(NamedTuple):
+    """A trained run ready to classify: its config, jitted eval step, best state, input mode."""
+
+    config: Any
+    eval_fn: Any
+    state: Any
+    mode: input_pipeline.InputMode
+    names: tuple[str, ...]
+
+
+def load_trained(workdir: str | Path) -> Trained:
+    """The best checkpoint of a training workdir (single device), checked against its config:
+    a checkpoint that does not fit the model the config builds raises CheckpointMismatch
+    naming the arrays."""
     workdir = Path(workdir)
     path = workdir / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: not a training workdir")
-    config = config_lib.from_json_dict(json.loads(path.read_text()))
-    num_classes = int(config.data.num_classes)
-    model = train.make_model(config.model, num_classes, jax.random.key(0))
-    model_def, params, stats = train.split_model(model)
-    tx, _ = train.make_optimizer(config.train, 1)
-    like = train.init_state(params, stats, tx)
-    ckpt = train.Checkpoints(workdir)
     try:
-        restored = ckpt.restore(ckpt.best, like)
+        config = config_lib.from_json_dict(json.loads(path.read_text()))
+        config_lib.validate_config(config)
+    except (json.JSONDecodeError, config_lib.ConfigError) as err:
+        raise config_lib.ConfigError(f"{path}: {err}") from err
+    model_def, params, stats = train.build_model(config, jax.random.key(0))
+    tx, _ = train.make_optimizer(config.train)
+    like = train.init_state(params, stats, tx)
+    if not (workdir / "checkpoints").is_dir():
+        raise FileNotFoundError(f"{workdir}/checkpoints not found: the run saved no epoch yet")
+    ckpt = Checkpoints(workdir, read_only=True)
+    try:
+        restored = ckpt.restore(ckpt.best_epoch(), like)
     finally:
         ckpt.close()
     if restored is None:
-        raise FileNotFoundError(f"{workdir}/checkpoints/best has no checkpoint")
+        raise FileNotFoundError(f"{workdir}/checkpoints has no checkpoint")
     eval_fn = jax.jit(train.make_eval_step(model_def))
-    return config, eval_fn, restored[0]
+    return Trained(config, eval_fn, restored[0], input_pipeline.input_mode(config.input),
+                   metrics.run_class_names(int(config.data.num_classes)))
 
 
-def predict_frame(
-    workdir: str | Path,
-    root: str | Path,
-    frame_id: str,
-    *,
-    split: str = "training",
-    labels_file: str | Path | None = None,
-) -> list[dict[str, Any]]:
-    """One dict per object: index, type, n_points, n_occluded, class, probability, probs."""
-    config, eval_fn, state = load_trained(workdir)
-    names = train.run_class_names(int(config.data.num_classes))
-    settings = preprocess.settings_from_config(config)
-    frame_id = f"{int(frame_id):06d}"
-    frame = load_frame(root, frame_id, split, labels=labels_file is None and split == "training")
+def frame_with_labels(root, frame_id: str, split: str, labels_file=None) -> Frame:
+    """A frame with its own labels, or with ``labels_file``'s (a detector's output); a frame
+    of the unlabelled testing split needs ``labels_file``."""
+    if labels_file is None and split != "training":
+        raise ValueError(f"split {split!r} has no labels: pass --labels FILE (KITTI label "
+                         "format, e.g. a detector's output)")
+    frame = load_frame(root, frame_id, split, labels=labels_file is None)
     if labels_file is not None:
         frame = Frame(frame.frame_id, frame.points, frame.calib, read_labels(labels_file))
-    arrays = preprocess.compute_frame(root, frame_id, settings, frame=frame)
+    return frame
+
+
+def classify(trained: Trained, arrays: dict[str, np.ndarray], batch_size: int = 128
+             ) -> np.ndarray:
+    """(M, C) class probabilities of preprocessed per-object arrays (``process_frame``, or
+    the concatenation of several frames'), every object kept."""
+    mode = trained.mode
+    points = input_pipeline.normalise(arrays[f"points_{mode.sample}"], arrays["box"],
+                                      trained.config.data.frame)[..., : mode.channels]
+    mask = arrays[f"mask_{mode.sample}"]
+    glob = (arrays["box"][:, 3:6].astype(np.float32) if mode.box_size
+            else np.zeros((len(points), 0), np.float32))
+    out = []
+    for start in range(0, len(points), batch_size):
+        sl = slice(start, start + batch_size)
+        n = len(points[sl])
+        batch = {k: np.concatenate([a[sl], np.repeat(a[sl][:1], batch_size - n, 0)])
+                 for k, a in (("points", points), ("mask", mask), ("globals", glob))}
+        out.append(np.asarray(jax.device_get(trained.eval_fn(trained.state, batch)))[:n])
+    if not out:
+        return np.zeros((0, len(trained.names)), np.float32)
+    return np.concatenate(out)
+
+
+def prediction_rows(trained: Trained, arrays: dict[str, np.ndarray], probs: np.ndarray
+                    ) -> list[dict[str, Any]]:
+    """One dict per object: index, type, point counts, predicted class and probabilities."""
+    names, min_points = trained.names, int(trained.config.data.min_points)
+    rows = []
+    for i in range(len(probs)):
+        order = np.argsort(-probs[i])
+        rows.append({
+            "index": int(arrays["index"][i]),
+            "type": str(arrays["type"][i]),
+            "n_points": int(arrays["n_points"][i]),
+            "n_occluded": int(arrays["n_obstacle"][i] + arrays["n_self"][i]),
+            "n_overflow": int(arrays["overflow"][i]),
+            "class": names[order[0]],
+            "probability": float(probs[i, order[0]]),
+            "runner_up": names[order[1]],
+            "runner_up_probability": float(probs[i, order[1]]),
+            "probs": dict(zip(names, probs[i].tolist(), strict=True)),
+            "too_few_points": bool(arrays["n_points"][i] < min_points),
+        })
+    return rows
+
+
+def predict_frame(workdir: str | Path, root: str | Path, frame_id: str, *,
+                  split: str = "training", labels_file: str | Path | None = None,
+                  trained: Trained | None = None) -> list[dict[str, Any]]:
+    """One dict per object of a frame (see :func:`prediction_rows`), through the run's own
+    per-frame processing (``occjax.frame.process_frame``) and best checkpoint."""
+    trained = load_trained(workdir) if trained is None else trained
+    frame = frame_with_labels(root, f"{int(frame_id):06d}", split, labels_file)
+    arrays = process_frame(frame, frame_settings(trained.config))
     if arrays["index"].size == 0:
         return []
-    raw = bool(config.sampling.measured_only)
-    pts = arrays["points_raw" if raw else "points"]
-    mask = arrays["mask_raw" if raw else "mask"]
-    pts = input_pipeline.normalise(pts, arrays["box"], config.data.frame)
-    pts = input_pipeline.select_channels(pts, int(config.model.input_dim))
-    probs = np.asarray(jax.device_get(eval_fn(state, {"points": pts, "mask": mask})))
-    out = []
-    for i in range(arrays["index"].size):
-        order = np.argsort(-probs[i])
-        out.append(
-            {
-                "index": int(arrays["index"][i]),
-                "type": str(arrays["type"][i]),
-                "n_points": int(arrays["n_points"][i]),
-                "n_occluded": int(arrays["n_obstacle"][i] + arrays["n_self"][i]),
-                "class": names[order[0]],
-                "probability": float(probs[i, order[0]]),
-                "runner_up": names[order[1]],
-                "runner_up_probability": float(probs[i, order[1]]),
-                "probs": dict(zip(names, probs[i].tolist(), strict=True)),
-                "too_few_points": bool(arrays["n_points"][i] < int(config.data.min_points)),
-            }
-        )
-    return out
+    return prediction_rows(trained, arrays, classify(trained, arrays))
 
 
 def format_predictions(rows: list[dict[str, Any]], frame_id: str) -> str:
@@ -101,11 +147,10 @@ def format_predictions(rows: list[dict[str, Any]], frame_id: str) -> str:
         f"  {'runner-up':12s} {'prob':>5s}",
     ]
     for r in rows:
-        note = (
-            "  (fewer measured points than the run's data.min_points)"
-            if r["too_few_points"]
-            else ""
-        )
+        note = "  (fewer measured points than the run's data.min_points)" if r[
+            "too_few_points"] else ""
+        if r["n_overflow"]:
+            note += f"  ({r['n_overflow']} points beyond the occlusion capacities)"
         lines.append(
             f"{r['index']:3d} {r['type']:14s} {r['n_points']:6d} {r['n_occluded']:6d}  "
             f"{r['class']:12s} {r['probability']:5.3f}  {r['runner_up']:12s} "
@@ -114,36 +159,24 @@ def format_predictions(rows: list[dict[str, Any]], frame_id: str) -> str:
     return "\n".join(lines)
 
 
-USAGE = (
-    "usage: python -m occjax.predict WORKDIR KITTI_ROOT FRAME_ID [--split training] [--labels FILE]"
-)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if any(a in ("-h", "--help") for a in argv):
-        print(USAGE)
-        return 0
-    opts = {"--split": "training", "--labels": None}
-    pos = []
-    it = iter(argv)
-    for item in it:
-        key, eq, value = item.partition("=")
-        if key in opts:
-            opts[key] = value if eq else next(it, None)
-        else:
-            pos.append(item)
-    if len(pos) != 3:
-        print(USAGE, file=sys.stderr)
-        return 2
+    parser = argparse.ArgumentParser(prog="python -m occjax.predict",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("workdir", help="a training workdir (config.json, checkpoints/)")
+    parser.add_argument("root", help="KITTI object root")
+    parser.add_argument("frame_id", help="frame id, e.g. 000042 or 42")
+    parser.add_argument("--split", default="training", help="training (default) or testing")
+    parser.add_argument("--labels", default=None, metavar="FILE",
+                        help="boxes from this KITTI label file (required for --split testing)")
+    args = parser.parse_args(argv)
     try:
-        rows = predict_frame(
-            pos[0], pos[1], pos[2], split=opts["--split"], labels_file=opts["--labels"]
-        )
-    except (FileNotFoundError, ValueError) as err:
+        frame_id = f"{int(args.frame_id):06d}"
+        rows = predict_frame(args.workdir, args.root, frame_id, split=args.split,
+                             labels_file=args.labels)
+    except (OSError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    print(format_predictions(rows, f"{int(pos[2]):06d}"))
+    print(format_predictions(rows, frame_id))
     return 0
 
 

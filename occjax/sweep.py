@@ -71,13 +71,14 @@ def _spec(config: str, preset: str) -> str:
 def prepare_data(configs: Sequence[str], preset: str, overrides: Sequence[str]) -> None:
     """Generates / finds the data and fills the preprocessing cache of each config, once."""
     from occjax import config as config_lib
-    from occjax import train
+    from occjax import datasets, train
 
     for name in configs:
         config = config_lib.load_config(_spec(name, preset), overrides)
+        config_lib.validate_config(config)
         train.enable_compile_cache(config)
         print(f"[sweep] preparing data for {name}", flush=True)
-        train.prepare_datasets(config, progress=True)
+        datasets.prepare_datasets(config, progress=True)
 
 
 def _core_groups(jobs: int) -> list[set[int]]:

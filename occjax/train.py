@@ -1,29 +1,27 @@
-"""Training and evaluation of the PointNet object classifier (big_vision style, top to bottom).
+"""Training and evaluation of the object classifier (big_vision style, top to bottom).
 
 ``python -m occjax.train --config NAME[:ARG] --workdir DIR [--set key.path=value ...]``
 (``--config.key.path=value`` works as well). ``make exp CONFIG=kitti7_occ`` runs it.
 
 What :func:`train_and_evaluate` does, in order:
 
-1. workdir: writes ``config.json`` (a rerun with a different config in the same workdir stops
-   with an error; only ``train.epochs`` may change, to extend a run).
-2. data: real KITTI (``occjax.data.find_kitti_root``) or the synthetic scenes
-   (``occjax.data.synthetic.generate_dataset``, generated once into
-   ``<data.cache_dir>/synthetic/<settings key>/``); see :func:`resolve_data` and
-   :func:`make_splits`.
-3. preprocessing (ground, occlusion, sampling; cached on disk): :mod:`occjax.preprocess`.
-4. model, optimiser (Adam, step-decayed learning rate), train state, device mesh, jit steps.
-5. orbax checkpoints ``checkpoints/latest`` and ``checkpoints/best`` (by validation mean class
-   accuracy); an existing ``latest`` is restored and the run continues from the epoch after it
-   with the same data order and PRNG stream, so an interrupted and resumed run equals an
-   uninterrupted one. Lines of ``metrics.jsonl`` past the restored epoch are dropped first.
-6. epochs: train (per-step losses are checked; a non-finite one raises FloatingPointError
-   naming the step), validate, append a line to ``metrics.jsonl``, checkpoint.
-7. test: the best checkpoint on the test split -> ``results.json``, ``confusion_matrix.png``,
+1. workdir: takes its lock (a second run on the same workdir stops with an error), writes
+   ``config.json`` (a rerun with a different config stops with an error; only ``train.epochs``
+   may change, to extend a run).
+2. data: ``occjax.datasets.prepare_datasets`` (find or generate, split by frames, preprocess
+   with the cache of ``occjax.preprocess``, model inputs for ``config.input``).
+3. model (``occjax.models``, by ``model.name``), optimiser (Adam, step-decayed learning rate),
+   train state, device mesh, jitted steps.
+4. checkpoints (``occjax.checkpoints``): the latest epoch is restored and the run continues
+   after it with the same data order and PRNG stream, so an interrupted and resumed run equals
+   an uninterrupted one. Lines of ``metrics.jsonl`` past the restored epoch are dropped first.
+5. epochs: train (a non-finite loss raises FloatingPointError naming the step), validate,
+   append a line to ``metrics.jsonl``, then save the epoch (one atomic commit).
+6. test: the best epoch on the test split -> ``results.json``, ``confusion_matrix.png``,
    ``per_class_accuracy.png``; a summary table on stdout.
 
 The train step is a pure function of (state, batch, rng) compiled with ``jax.jit`` over a
-``Mesh`` of all local devices with a ``'data'`` axis: the batch is sharded along it, the state
+``Mesh`` of all devices with a ``'data'`` axis: the batch is sharded along it, the state
 replicated (batch norm statistics are over the global batch, so the result does not depend on
 the number of devices). PRNG: the step's key is ``fold_in(rng, step)`` with ``rng`` derived from
 ``config.seed``; it is split into augmentation and dropout keys.
@@ -31,10 +29,10 @@ the number of devices). PRNG: the step's key is ``fold_in(rng, step)`` with ``rn
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
+import fcntl
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -51,24 +49,11 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from occjax import config as config_lib
 from occjax import input_pipeline, metrics
-from occjax.data.classes import class_names
+from occjax.checkpoints import Checkpoints, TrainState
 from occjax.files import append_json_line, atomic_write_bytes, atomic_write_json
-from occjax.models.pointnet import PointNet, feature_transform_regularizer
+from occjax.models import feature_transform_regularizer, make_model
 
 # ------------------------------------------------------------------------------- model and state
-
-
-class TrainState(NamedTuple):
-    """Everything that changes during training (a pytree; replicated over the mesh).
-
-    step: () int32 optimiser steps done. params / batch_stats: nnx.State of the model's
-    Params and BatchStats. opt_state: optax state of ``params``.
-    """
-
-    step: jax.Array
-    params: Any
-    batch_stats: Any
-    opt_state: Any
 
 
 class ModelDef(NamedTuple):
@@ -79,24 +64,7 @@ class ModelDef(NamedTuple):
     other: Any  # rng streams etc. (not trained, not updated: dropout keys come from the step)
 
 
-def make_model(
-    model_config: ml_collections.ConfigDict, num_classes: int, key: jax.Array
-) -> PointNet:
-    """PointNet from ``config.model`` (input_dim, width, dropout_rate), initialised from ``key``."""
-    if model_config.name != "pointnet":
-        raise ValueError(
-            f"config.model.name: only 'pointnet' is implemented, got {model_config.name!r}"
-        )
-    return PointNet(
-        int(model_config.input_dim),
-        num_classes,
-        width=float(model_config.width),
-        dropout_rate=float(model_config.dropout_rate),
-        rngs=nnx.Rngs(params=key, dropout=jax.random.fold_in(key, 1)),
-    )
-
-
-def split_model(model: PointNet) -> tuple[ModelDef, Any, Any]:
+def split_model(model: nnx.Module) -> tuple[ModelDef, Any, Any]:
     """(ModelDef, params, batch_stats) of a model."""
     model.eval()
     eval_graph, _, _, _ = nnx.split(model, nnx.Param, nnx.BatchStat, ...)
@@ -105,15 +73,25 @@ def split_model(model: PointNet) -> tuple[ModelDef, Any, Any]:
     return ModelDef(train_graph, eval_graph, other), params, batch_stats
 
 
-def learning_rate_schedule(
-    train_config: ml_collections.ConfigDict, steps_per_epoch: int
-) -> optax.Schedule:
+def build_model(config: ml_collections.ConfigDict, key: jax.Array) -> tuple[ModelDef, Any, Any]:
+    """The config's network (``model.*``, ``input``, ``data.num_classes``), split."""
+    mode = input_pipeline.input_mode(config.input)
+    model = make_model(
+        config.model,
+        input_dim=mode.channels,
+        num_classes=int(config.data.num_classes),
+        global_dim=mode.global_dim,
+        key=key,
+    )
+    return split_model(model)
+
+
+def learning_rate_schedule(train_config: ml_collections.ConfigDict) -> optax.Schedule:
     """Step decay: ``lr * decay_rate ** floor(samples / decay_every_samples)``, floored at lr_min.
 
     ``train.lr_decay_every_samples`` (PointNet: 200000) counts training samples; the decay
     happens every ``max(1, round(samples / batch_size))`` steps. 0 disables the decay.
     """
-    del steps_per_epoch
     every = int(train_config.lr_decay_every_samples)
     if every <= 0:
         return optax.constant_schedule(float(train_config.lr))
@@ -128,9 +106,9 @@ def learning_rate_schedule(
     return lambda step: jnp.maximum(decay(step), floor)
 
 
-def make_optimizer(train_config: ml_collections.ConfigDict, steps_per_epoch: int):
+def make_optimizer(train_config: ml_collections.ConfigDict):
     """(optax Adam with the step-decayed learning rate, the schedule)."""
-    schedule = learning_rate_schedule(train_config, steps_per_epoch)
+    schedule = learning_rate_schedule(train_config)
     return optax.adam(schedule), schedule
 
 
@@ -158,6 +136,13 @@ def class_weights(labels: np.ndarray, num_classes: int, mode: str) -> np.ndarray
     return w.astype(np.float32)
 
 
+def _model_call(model, batch: dict, points, box_size=None, dropout_key=None):
+    globals_ = batch.get("globals") if box_size is None else box_size
+    if globals_ is not None and globals_.shape[-1] == 0:
+        globals_ = None
+    return model(points, batch["mask"], global_features=globals_, dropout_key=dropout_key)
+
+
 def make_train_step(
     model_def: ModelDef,
     tx: optax.GradientTransformation,
@@ -168,30 +153,39 @@ def make_train_step(
 ) -> Callable:
     """Pure train step ``(state, batch, rng) -> (state, metrics)`` (not yet jit-compiled).
 
-    ``batch``: points (B, P, D) f32, mask (B, P) bool, labels (B,) int32. ``metrics``: loss (total),
-    ce, reg, correct (number right), count (B), all scalars. Batch norm uses the batch statistics
-    and its running averages come out updated; dropout and augmentation keys are derived from
-    ``fold_in(rng, state.step)``.
+    ``batch``: points (B, P, D) f32, mask (B, P) bool, globals (B, G) f32, labels (B,) int32.
+    ``metrics``: loss (total), ce, reg, correct (number right), count (B), all scalars. Batch
+    norm uses the batch statistics and its running averages come out updated; dropout and
+    augmentation keys are derived from ``fold_in(rng, state.step)``.
     """
     weights = jnp.asarray(weights, jnp.float32)
 
     def train_step(state: TrainState, batch: dict, rng: jax.Array):
         key = jax.random.fold_in(rng, state.step)
         k_aug, k_drop = jax.random.split(key)
-        points = input_pipeline.augment(k_aug, batch["points"], batch["mask"], augment)
+        globals_ = batch.get("globals")
+        if globals_ is not None and globals_.shape[-1]:
+            points, globals_ = input_pipeline.augment(
+                k_aug, batch["points"], batch["mask"], augment, box_size=globals_
+            )
+        else:
+            points = input_pipeline.augment(k_aug, batch["points"], batch["mask"], augment)
         labels = batch["labels"]
 
         def loss_fn(params):
             model = nnx.merge(
                 model_def.train_graph, params, state.batch_stats, model_def.other, copy=True
             )
-            logits, transform = model(points, batch["mask"], dropout_key=k_drop)
+            logits, transform = _model_call(model, batch, points, globals_, k_drop)
             ce = optax.softmax_cross_entropy_with_integer_labels(logits, labels)
             w = weights[labels]
             ce = jnp.sum(w * ce) / jnp.maximum(jnp.sum(w), 1e-12)
-            reg = feature_transform_regularizer(transform, regularizer_weight)
-            new_stats = nnx.state(model, nnx.BatchStat)
-            return ce + reg, (logits, new_stats, ce, reg)
+            reg = (
+                jnp.zeros((), jnp.float32)
+                if transform is None
+                else feature_transform_regularizer(transform, regularizer_weight)
+            )
+            return ce + reg, (logits, nnx.state(model, nnx.BatchStat), ce, reg)
 
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         (loss, (logits, new_stats, ce, reg)), grads = grad_fn(state.params)
@@ -217,7 +211,7 @@ def make_eval_step(model_def: ModelDef) -> Callable:
         model = nnx.merge(
             model_def.eval_graph, state.params, state.batch_stats, model_def.other, copy=True
         )
-        logits, _ = model(batch["points"], batch["mask"])
+        logits, _ = _model_call(model, batch, batch["points"])
         return jax.nn.softmax(logits, axis=-1)
 
     return eval_step
@@ -228,8 +222,7 @@ def make_eval_step(model_def: ModelDef) -> Callable:
 
 def make_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
     """1-D mesh with axis 'data' over ``devices`` (default: all devices)."""
-    devices = list(jax.devices() if devices is None else devices)
-    return Mesh(np.array(devices), ("data",))
+    return Mesh(np.array(list(jax.devices() if devices is None else devices)), ("data",))
 
 
 def compile_steps(
@@ -299,9 +292,10 @@ def train_epoch(
     batch_size: int,
     seed: int,
     epoch: int,
-    log_every: int,
+    host_sync_every: int,
 ) -> tuple[TrainState, dict[str, float]]:
-    """One epoch over ``objects`` (order from (seed, epoch)). Returns (state, mean metrics)."""
+    """One epoch over ``objects`` (order from (seed, epoch)); losses reach the host every
+    ``host_sync_every`` steps (and are checked). Returns (state, mean metrics)."""
     step0 = int(jax.device_get(state.step))
     pending, losses, correct, count, steps = [], [], 0, 0, 0
     t0 = time.perf_counter()
@@ -319,7 +313,7 @@ def train_epoch(
         state, out = train_fn(state, put_batch(mesh, batch), rng)
         pending.append(out)
         steps += 1
-        if len(pending) >= log_every:
+        if len(pending) >= host_sync_every:
             flush()
     if pending:
         flush()
@@ -363,272 +357,60 @@ def evaluate(
     return report, probs
 
 
-# ------------------------------------------------------------------------------------------ data
+# ------------------------------------------------------------------------------------ workdir
 
 
-class DataInfo(NamedTuple):
-    """Which data a run uses: source 'kitti' or 'synthetic', its root, and how it was found."""
-
-    source: str
-    root: Path
-    how: str
-
-
-def _settings_key(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def resolve_data(data_config: ml_collections.ConfigDict, *, progress: bool = True) -> DataInfo:
-    """Finds real KITTI or generates (once) the synthetic scenes, per ``config.data.source``.
-
-    'auto': KITTI if ``occjax.data.find_kitti_root(data.kitti_root)`` finds one, else synthetic;
-    'kitti': KITTI or an error saying where it was looked for; 'synthetic': always synthetic.
-    """
-    from occjax.data.dataset import find_kitti_root
-
-    source = data_config.source
-    if source not in ("auto", "kitti", "synthetic"):
-        raise ValueError(f"config.data.source must be auto, kitti or synthetic, got {source!r}")
-    if source in ("auto", "kitti"):
-        root = find_kitti_root(data_config.kitti_root or None)
-        if root is not None:
-            how = "data.kitti_root / $KITTI_ROOT / data/kitti"
-            return DataInfo("kitti", Path(root).resolve(), how)
-        if source == "kitti":
-            raise FileNotFoundError(
-                "config.data.source='kitti' but no KITTI root found: set --set "
-                "data.kitti_root=PATH, $KITTI_ROOT, or put it at data/kitti"
-            )
-    from occjax.data import synthetic
-
-    syn = data_config.synthetic
-    scene = synthetic.SceneConfig.from_dict(syn.scene.to_dict())
-    key = _settings_key(
-        {
-            "generator_version": synthetic.GENERATOR_VERSION,
-            "num_frames": int(syn.num_frames),
-            "seed": int(syn.seed),
-            "scene": dataclasses.asdict(scene),
-        }
-    )
-    out = Path(data_config.cache_dir) / "synthetic" / key
-    root = synthetic.generate_dataset(
-        out, int(syn.num_frames), int(syn.seed), config=scene, progress=progress
-    )
-    why = "no KITTI root found" if source == "auto" else "data.source='synthetic'"
-    return DataInfo("synthetic", Path(root).resolve(), f"generated synthetic scenes ({why})")
-
-
-def _tuplify(v: Any) -> Any:
-    return tuple(_tuplify(x) for x in v) if isinstance(v, (list, tuple)) else v
-
-
-def make_splits(root: Path, data_config: ml_collections.ConfigDict) -> dict[str, tuple[str, ...]]:
-    """Frame-level train / val / test splits of a KITTI root (labelled ``training`` frames).
-
-    * ``ImageSets/{train,val,test}.txt`` all present: used as they are.
-    * ``ImageSets/{train,val}.txt`` (the usual KITTI 3DOP split, and the synthetic scenes): val.txt
-      is the test split (as in papers reporting on KITTI val) and a ``data.val_fraction`` share
-      of train.txt's frames (``split_frames``, seed ``data.split_seed``) is held out for
-      validation (checkpoint selection).
-    * no split files: all frames -> test share ``data.test_fraction`` then validation share
-      ``data.val_fraction`` of the rest, both with ``split_frames``.
-    ``data.max_{train,val,test}_frames`` (0 = all) then keep the first frames of each split.
-    """
-    from occjax.data.dataset import list_frames
-    from occjax.data.splits import read_split_file, split_frames
-
-    sets = root / "ImageSets"
-    seed = int(data_config.split_seed)
-    if all((sets / f"{n}.txt").is_file() for n in ("train", "val", "test")):
-        splits = {n: read_split_file(sets / f"{n}.txt") for n in ("train", "val", "test")}
-    elif (sets / "train.txt").is_file() and (sets / "val.txt").is_file():
-        train, val = split_frames(
-            read_split_file(sets / "train.txt"), data_config.val_fraction, seed
-        )
-        splits = {"train": train, "val": val, "test": read_split_file(sets / "val.txt")}
-    else:
-        rest, test = split_frames(list_frames(root), data_config.test_fraction, seed)
-        train, val = split_frames(rest, data_config.val_fraction, seed + 1)
-        splits = {"train": train, "val": val, "test": test}
-    for name in ("train", "val", "test"):
-        cap = int(data_config[f"max_{name}_frames"])
-        if cap > 0:
-            splits[name] = tuple(splits[name][:cap])
-        if not splits[name]:
-            raise ValueError(f"split {name!r} of {root} has no frames")
-    overlap = (set(splits["train"]) & set(splits["test"])) | (
-        set(splits["val"]) & set(splits["test"])
-    )
-    if overlap:
-        raise ValueError(
-            f"{len(overlap)} frames are in test and another split, e.g. {sorted(overlap)[0]}"
-        )
-    return splits
-
-
-def to_objects(
-    arrays: dict[str, np.ndarray], config: ml_collections.ConfigDict
-) -> input_pipeline.Objects:
-    """Preprocessed arrays -> model inputs.
-
-    Keeps objects with at least ``data.min_points`` measured points (the same objects for the
-    3D and 4D inputs), takes the measured-only sample when ``sampling.measured_only`` (3D raw
-    input) and the occlusion sample otherwise, normalises (``data.frame``) and keeps
-    ``model.input_dim`` channels.
-    """
-    keep = arrays["n_points"] >= int(config.data.min_points)
-    raw = bool(config.sampling.measured_only)
-    points = arrays["points_raw" if raw else "points"][keep]
-    mask = arrays["mask_raw" if raw else "mask"][keep]
-    pts = input_pipeline.normalise(points, arrays["box"][keep], config.data.frame)
-    return input_pipeline.Objects(
-        points=input_pipeline.select_channels(pts, int(config.model.input_dim)),
-        mask=mask,
-        labels=arrays["class_id"][keep].astype(np.int32),
-        occluded=arrays["occluded"][keep].astype(np.int8),
-        frame_ids=arrays["frame_id"][keep],
-        index=arrays["index"][keep].astype(np.int32),
-    )
-
-
-def prepare_datasets(
-    config: ml_collections.ConfigDict, *, progress: bool = True
-) -> tuple[dict[str, input_pipeline.Objects], dict[str, Any]]:
-    """Finds or generates the data, splits it and preprocesses every split (cached).
-
-    Returns ({'train', 'val', 'test'} -> Objects, a record of the data used: source, root, how
-    it was found, frames per split, preprocessing cache folder).
-    """
-    from occjax import preprocess
-
-    log = print if progress else (lambda *a, **k: None)
-    info = resolve_data(config.data, progress=progress)
-    log(f"data: {info.source} at {info.root} ({info.how})")
-    splits = make_splits(info.root, config.data)
-    settings = preprocess.settings_from_config(config)
-    datasets, cache, overflow_record = {}, None, {}
-    for name, ids in splits.items():
-        arrays = preprocess.preprocess_frames(
-            info.root,
-            ids,
-            settings,
-            cache_dir=Path(config.data.cache_dir) / "preprocessed",
-            num_classes=int(config.data.num_classes),
-            person_sitting=config.data.person_sitting,
-            progress=progress,
-            desc=f"preprocess {name}",
-        )
-        cache = preprocess.preprocess_frames.last_stats.get("folder")
-        # Fixed occlusion capacities never truncate silently: what overflowed is reported.
-        overflow = np.asarray(arrays["overflow"])
-        overflow_record[name] = {
-            "objects": int((overflow > 0).sum()),
-            "points": int(overflow.sum()),
-        }
-        if overflow.any():
-            log(
-                f"warning: occlusion capacity overflow in {name}: "
-                f"{overflow_record[name]['points']} occluded points dropped in "
-                f"{overflow_record[name]['objects']} of {overflow.size} "
-                "objects (raise config.occlusion.max_* to keep them)"
-            )
-        datasets[name] = to_objects(arrays, config)
-    record = {
-        "source": info.source,
-        "root": str(info.root),
-        "how": info.how,
-        "frames": {k: len(v) for k, v in splits.items()},
-        "preprocess_cache": cache,
-        "occlusion_overflow": overflow_record,
-    }
-    return datasets, record
-
-
-# ----------------------------------------------------------------------------------- checkpoints
-
-
-def _flat(state: TrainState) -> dict[str, Any]:
-    return {f"{i:05d}": leaf for i, leaf in enumerate(jax.tree_util.tree_leaves(state))}
-
-
-def _unflat(flat: dict[str, Any], like: TrainState) -> TrainState:
-    treedef = jax.tree_util.tree_structure(like)
-    return jax.tree_util.tree_unflatten(treedef, [flat[k] for k in sorted(flat)])
-
-
-class Checkpoints:
-    """orbax CheckpointManagers ``<workdir>/checkpoints/{latest,best}`` (one checkpoint each).
-
-    A checkpoint is a Composite of ``state`` (StandardSave of the TrainState's leaves) and
-    ``meta`` (JsonSave: epoch, best validation metric, and the metrics line of the epoch).
-    """
+class WorkdirLock:
+    """An exclusive lock on ``<workdir>/.lock`` (flock): one run per workdir at a time."""
 
     def __init__(self, workdir: Path):
-        import orbax.checkpoint as ocp
+        self.path = workdir / ".lock"
+        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self.fd)
+            raise RuntimeError(
+                f"{workdir} is in use by another run (lock {self.path}); wait "
+                "for it to finish or use another --workdir"
+            ) from None
 
-        self._ocp = ocp
-        opts = ocp.CheckpointManagerOptions(max_to_keep=1, create=True)
-        base = (workdir / "checkpoints").resolve()
-        self.latest = ocp.CheckpointManager(base / "latest", options=opts)
-        self.best = ocp.CheckpointManager(base / "best", options=opts)
-
-    def save(self, manager, epoch: int, state: TrainState, meta: dict) -> None:
-        ocp = self._ocp
-        manager.save(
-            epoch,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(_flat(jax.device_get(state))),
-                meta=ocp.args.JsonSave(meta),
-            ),
-            force=True,
-        )
-        manager.wait_until_finished()
-
-    def restore(self, manager, like: TrainState) -> tuple[TrainState, dict] | None:
-        step = manager.latest_step()
-        if step is None:
-            return None
-        ocp = self._ocp
-        abstract = jax.tree_util.tree_map(
-            lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype),
-            _flat(jax.device_get(like)),
-        )
-        got = manager.restore(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
-            ),
-        )
-        return _unflat(dict(got["state"]), like), dict(got["meta"])
-
-    def close(self) -> None:
-        self.latest.close()
-        self.best.close()
+    def release(self) -> None:
+        if self.fd is not None:
+            fcntl.flock(self.fd, fcntl.LOCK_UN)
+            os.close(self.fd)
+            self.fd = None
 
 
-def _read_metrics(path: Path, up_to_epoch: int) -> list[dict]:
-    """Lines of metrics.jsonl with epoch <= up_to_epoch (later ones are from a lost epoch)."""
+def read_metrics(path: Path, up_to_epoch: int) -> list[dict]:
+    """Lines of metrics.jsonl with epoch <= up_to_epoch (later ones are from a lost epoch; a
+    line cut short by a kill is dropped)."""
     if not path.is_file():
         return []
-    lines = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-    return [x for x in lines if x["epoch"] <= up_to_epoch]
+    lines = []
+    for text in path.read_text().splitlines():
+        try:
+            lines.append(json.loads(text))
+        except json.JSONDecodeError:
+            continue
+    return [x for x in lines if isinstance(x, dict) and x.get("epoch", 1 << 30) <= up_to_epoch]
 
 
-def _check_config(workdir: Path, config_json: dict) -> None:
+def check_workdir_config(workdir: Path, config_json: dict) -> None:
+    """Raises ValueError when ``workdir/config.json`` holds another config (except
+    ``train.epochs``, which may change to extend a run)."""
     path = workdir / "config.json"
     if not path.is_file():
         return
-    old = json.loads(path.read_text())
-    a = {k: v for k, v in old.items()}
-    b = {k: v for k, v in config_json.items()}
+    old = config_lib.upgrade_legacy(json.loads(path.read_text()))
+    a, b = json.loads(json.dumps(old)), json.loads(json.dumps(config_json))  # deep copies
     a.get("train", {}).pop("epochs", None)
     b.get("train", {}).pop("epochs", None)
     if a != b:
         diff = sorted(_diff_keys(a, b))
         raise ValueError(
-            f"{path} holds a run with a different config (differs at {', '.join(diff[:8])}); "
-            "use another --workdir or delete that one"
+            f"{path} holds a run with a different config (differs at "
+            f"{', '.join(diff[:8])}); use another --workdir or delete that one"
         )
 
 
@@ -660,28 +442,39 @@ def train_and_evaluate(
     """
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
+    lock = WorkdirLock(workdir)
+    try:
+        return _train_and_evaluate(config, workdir, datasets, stop_after_epoch, progress)
+    finally:
+        lock.release()
+
+
+def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progress):
     log = print if progress else (lambda *a, **k: None)
 
     # --- 1. workdir and config ------------------------------------------------------------
+    config_lib.validate_config(config)
     if config.distributed.initialize:
         jax.distributed.initialize(
             coordinator_address=config.distributed.coordinator_address or None,
             num_processes=config.distributed.num_processes or None,
-            process_id=config.distributed.process_id
-            if config.distributed.process_id >= 0
-            else None,
+            process_id=(
+                config.distributed.process_id if config.distributed.process_id >= 0 else None
+            ),
         )
     main_process = jax.process_index() == 0  # only process 0 writes logs, results and figures
     config_json = config_lib.to_json_dict(config)
-    _check_config(workdir, config_json)
+    check_workdir_config(workdir, config_json)
     if main_process:
         atomic_write_json(workdir / "config.json", config_json)
     num_classes = int(config.data.num_classes)
-    names = run_class_names(num_classes)
+    names = metrics.run_class_names(num_classes)
 
-    # --- 2./3. data and preprocessing -----------------------------------------------------
+    # --- 2. data and preprocessing -----------------------------------------------------------
     t_data = time.perf_counter()
     if datasets is None:
+        from occjax.datasets import prepare_datasets
+
         datasets, data_record = prepare_datasets(config, progress=progress)
     else:
         data_record = {
@@ -693,20 +486,16 @@ def train_and_evaluate(
     data_seconds = time.perf_counter() - t_data
     for name, objs in datasets.items():
         counts = np.bincount(objs.labels, minlength=num_classes)
-        shares = ", ".join(f"{n} {c}" for n, c in zip(names, counts, strict=True))
-        log(f"{name}: {len(objs)} objects: {shares}")
+        log(
+            f"{name}: {len(objs)} objects: "
+            + ", ".join(f"{n} {c}" for n, c in zip(names, counts, strict=True))
+        )
 
-    # --- 4. model, optimiser, state, mesh, steps --------------------------------------------
+    # --- 3. model, optimiser, state, mesh, steps ---------------------------------------------
     train_cfg = config.train
-    root_key = jax.random.key(int(config.seed))
-    init_key, rng = jax.random.split(root_key)
-    model = make_model(config.model, num_classes, init_key)
-    model_def, params, batch_stats = split_model(model)
-    steps_per_epoch = input_pipeline.num_train_steps(
-        len(datasets["train"]), int(train_cfg.batch_size)
-    )
-    tx, schedule = make_optimizer(train_cfg, steps_per_epoch)
-    aug = input_pipeline.AugmentConfig(**train_cfg.augment.to_dict())
+    init_key, rng = jax.random.split(jax.random.key(int(config.seed)))
+    model_def, params, batch_stats = build_model(config, init_key)
+    tx, schedule = make_optimizer(train_cfg)
     weights = class_weights(datasets["train"].labels, num_classes, train_cfg.class_weighting)
     mesh = make_mesh()
     train_fn, eval_fn = compile_steps(
@@ -714,7 +503,7 @@ def train_and_evaluate(
         make_train_step(
             model_def,
             tx,
-            augment=aug,
+            augment=input_pipeline.AugmentConfig(**train_cfg.augment.to_dict()),
             regularizer_weight=float(config.model.regularizer_weight),
             weights=weights,
         ),
@@ -723,27 +512,25 @@ def train_and_evaluate(
     state = put_replicated(mesh, init_state(params, batch_stats, tx))
     rng = put_replicated(mesh, rng)
 
-    # --- 5. checkpoints: resume ------------------------------------------------------------
+    # --- 4. checkpoints: resume ----------------------------------------------------------------
     ckpt = Checkpoints(workdir)
     metrics_path = workdir / "metrics.jsonl"
     start_epoch, best = 1, {"epoch": 0, "val_mean_class_accuracy": -1.0}
-    restored = ckpt.restore(ckpt.latest, state)
+    restored = ckpt.restore(ckpt.latest_epoch(), state)
     if restored is not None:
         state, meta = restored
         state = put_replicated(mesh, state)
         start_epoch, best = int(meta["epoch"]) + 1, meta["best"]
-        kept = _read_metrics(metrics_path, int(meta["epoch"]))
         if main_process:
+            kept = read_metrics(metrics_path, int(meta["epoch"]))
             text = "".join(json.dumps(x, sort_keys=True) + "\n" for x in kept)
             atomic_write_bytes(metrics_path, text.encode())
-        log(f"resumed from {workdir}/checkpoints/latest at epoch {meta['epoch']}")
+        log(f"resumed from {workdir}/checkpoints at epoch {meta['epoch']}")
     elif metrics_path.exists() and main_process:
         metrics_path.unlink()
 
-    # --- 6. epochs -----------------------------------------------------------------------------
-    epochs = int(train_cfg.epochs)
-    eval_bs = int(config.eval.batch_size)
-    seed = int(config.seed)
+    # --- 5. epochs -------------------------------------------------------------------------------
+    epochs, eval_bs, seed = int(train_cfg.epochs), int(config.eval.batch_size), int(config.seed)
     try:
         for epoch in range(start_epoch, epochs + 1):
             state, line = train_epoch(
@@ -755,7 +542,7 @@ def train_and_evaluate(
                 batch_size=int(train_cfg.batch_size),
                 seed=seed,
                 epoch=epoch,
-                log_every=int(train_cfg.log_every_steps),
+                host_sync_every=int(train_cfg.host_sync_every_steps),
             )
             val, _ = evaluate(eval_fn, state, datasets["val"], mesh, eval_bs, num_classes, names)
             step = int(jax.device_get(state.step))
@@ -767,18 +554,25 @@ def train_and_evaluate(
                 val_mean_class_accuracy=val["mean_class_accuracy"],
             )
             line = metrics.nan_to_none(line)
-            if main_process:
-                append_json_line(metrics_path, line)
             val_mca = line["val_mean_class_accuracy"] or 0.0
             if val_mca > best["val_mean_class_accuracy"]:
                 best = {"epoch": epoch, "val_mean_class_accuracy": val_mca}
-                ckpt.save(ckpt.best, epoch, state, {"epoch": epoch, "best": best})
-            ckpt.save(ckpt.latest, epoch, state, {"epoch": epoch, "best": best})
+            if main_process:
+                append_json_line(metrics_path, line)
+            ckpt.save(
+                epoch,
+                state,
+                {
+                    "epoch": epoch,
+                    "best": best,
+                    "metrics": {**line, "val_mean_class_accuracy": val_mca},
+                },
+            )
             log(
                 f"epoch {epoch:3d}/{epochs} loss {line['train_loss']:.4f} train acc "
-                f"{line['train_accuracy']:.3f} val acc {_fmt(line['val_overall_accuracy'])} "
-                f"val mean-class {_fmt(line['val_mean_class_accuracy'])} lr {line['lr']:.2e} "
-                f"{line['samples_per_second']:.0f} samples/s"
+                f"{line['train_accuracy']:.3f} val acc {metrics.fmt(line['val_overall_accuracy'])}"
+                f" val mean-class {metrics.fmt(line['val_mean_class_accuracy'])} lr "
+                f"{line['lr']:.2e} {line['samples_per_second']:.0f} samples/s"
             )
             if stop_after_epoch is not None and epoch >= stop_after_epoch:
                 ckpt.close()
@@ -791,28 +585,31 @@ def train_and_evaluate(
         )
         raise
 
-    # --- 7. test with the best checkpoint ----------------------------------------------------
-    best_restored = ckpt.restore(ckpt.best, state)
+    # --- 6. test with the best checkpoint ----------------------------------------------------
+    best_restored = ckpt.restore(best["epoch"] or ckpt.best_epoch(), state)
     ckpt.close()
     if best_restored is None:
-        raise RuntimeError(f"no best checkpoint in {workdir}/checkpoints/best")
+        raise RuntimeError(f"no checkpoint in {workdir}/checkpoints")
     best_state = put_replicated(mesh, best_restored[0])
     test, _ = evaluate(eval_fn, best_state, datasets["test"], mesh, eval_bs, num_classes, names)
     majority = float(max(test["class_shares"].values())) if test["count"] else float("nan")
-    results = {
-        "config": config.config_name if "config_name" in config else None,
-        "config_arg": config.config_arg if "config_arg" in config else None,
-        "data": data_record,
-        "data_seconds": data_seconds,
-        "best_epoch": best["epoch"],
-        "best_val_mean_class_accuracy": best["val_mean_class_accuracy"],
-        "class_names": list(names),
-        "num_objects": {k: len(v) for k, v in datasets.items()},
-        "majority_class_share": majority,
-        "test": test,
-        "devices": [str(d) for d in mesh.devices.flat],
-    }
-    results = metrics.nan_to_none(results)
+    results = metrics.nan_to_none(
+        {
+            "config": config.get("config_name"),
+            "config_arg": config.get("config_arg"),
+            "input": config.input,
+            "model": config.model.name,
+            "data": data_record,
+            "data_seconds": data_seconds,
+            "best_epoch": best["epoch"],
+            "best_val_mean_class_accuracy": best["val_mean_class_accuracy"],
+            "class_names": list(names),
+            "num_objects": {k: len(v) for k, v in datasets.items()},
+            "majority_class_share": majority,
+            "test": test,
+            "devices": [str(d) for d in mesh.devices.flat],
+        }
+    )
     if not main_process:
         return results
     atomic_write_json(workdir / "results.json", results)
@@ -825,64 +622,11 @@ def train_and_evaluate(
     plots.plot_per_class_accuracy(
         {title: test["per_class_accuracy"]}, names, workdir / "per_class_accuracy.png"
     )
-    log(summary_table(results, workdir))
+    log(metrics.summary_table(results, workdir))
     return results
 
 
-def run_class_names(num_classes: int) -> tuple[str, ...]:
-    """The paper's names for 7 or 5 classes; 'class0'.. for other counts (in-memory tests)."""
-    if num_classes in (5, 7):
-        return class_names(num_classes)
-    return tuple(f"class{i}" for i in range(num_classes))
-
-
-def _fmt(x: float | None) -> str:
-    return "  n/a" if x is None else f"{x:.3f}"
-
-
-def summary_table(results: dict, workdir: Path) -> str:
-    """Human-readable summary of results.json."""
-    test = results["test"]
-    names = results["class_names"]
-    rows = [
-        f"\n== {results['config']} on {results['data']['source']} data ({results['data']['root']})",
-        "objects: " + ", ".join(f"{k} {v}" for k, v in results["num_objects"].items()),
-        f"best epoch {results['best_epoch']} (val mean-class acc "
-        f"{_fmt(results['best_val_mean_class_accuracy'])})",
-        f"test overall accuracy     {_fmt(test['overall_accuracy'])}",
-        f"test mean class accuracy  {_fmt(test['mean_class_accuracy'])}",
-        f"majority-class share      {_fmt(results['majority_class_share'])}",
-        "",
-        f"{'class':12s} {'count':>6s} {'share':>6s} {'acc':>6s}",
-    ]
-    for n in names:
-        rows.append(
-            f"{n:12s} {test['class_counts'][n]:6d} {test['class_shares'][n]:6.3f} "
-            f"{_fmt(test['per_class_accuracy'][n]):>6s}"
-        )
-    rows.append("")
-    rows.append(f"{'occlusion':12s} {'count':>6s} {'acc':>6s} {'mean-cls':>8s}")
-    for level, v in test.get("by_occlusion", {}).items():
-        rows.append(
-            f"{level:12s} {v['count']:6d} {_fmt(v['overall_accuracy']):>6s} "
-            f"{_fmt(v['mean_class_accuracy']):>8s}"
-        )
-    rows.append("")
-    rows.append(
-        f"outputs in {workdir}/: config.json metrics.jsonl results.json "
-        "confusion_matrix.png per_class_accuracy.png checkpoints/{latest,best}"
-    )
-    return "\n".join(rows)
-
-
 # ------------------------------------------------------------------------------------------ CLI
-
-USAGE = """usage: python -m occjax.train --config NAME[:ARG] --workdir DIR [--set key=value ...]
-
-  --config NAME[:ARG]   a config in configs/ (e.g. kitti7_occ, kitti7_occ:small) or a .py path
-  --workdir DIR         outputs and checkpoints; rerunning continues an interrupted run
-  --set key.path=value  override a config value (repeatable); --config.key.path=value also works
-"""
 
 
 def enable_compile_cache(config) -> None:
@@ -890,37 +634,30 @@ def enable_compile_cache(config) -> None:
     ``<data.cache_dir>/jax_cache`` between processes (command-line runs only: it is global state).
     Each new shape of the preprocessing and the train step otherwise compiles again (~1-3 s)."""
     if config.data.get("compile_cache", False):
-        jax.config.update("jax_compilation_cache_dir",
-                          str(Path(config.data.cache_dir) / "jax_cache"))
+        jax.config.update(
+            "jax_compilation_cache_dir", str(Path(config.data.cache_dir) / "jax_cache")
+        )
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if any(a in ("-h", "--help") for a in argv):
-        print(USAGE)
-        return 0
+    parser = config_lib.argument_parser("python -m occjax.train", __doc__.split("\n")[0])
+    parser.add_argument(
+        "--workdir",
+        required=True,
+        help="outputs and checkpoints; rerunning continues an interrupted run",
+    )
     try:
-        overrides, rest = config_lib.split_overrides(argv)
-        opts: dict[str, str] = {}
-        it = iter(rest)
-        for item in it:
-            key, eq, value = item.partition("=")
-            if key not in ("--config", "--workdir"):
-                raise config_lib.ConfigError(f"unknown argument {item!r}\n{USAGE}")
-            opts[key] = value if eq else next(it, "")
-        if not opts.get("--config") or not opts.get("--workdir"):
-            raise config_lib.ConfigError(f"--config and --workdir are required\n{USAGE}")
-        config = config_lib.load_config(opts["--config"], overrides)
+        args, config = config_lib.parse_args(parser, argv)
     except config_lib.ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     enable_compile_cache(config)
     try:
-        train_and_evaluate(config, opts["--workdir"])
+        train_and_evaluate(config, args.workdir)
     except KeyboardInterrupt:
         return 130
-    except (FloatingPointError, FileNotFoundError, ImportError, ValueError) as err:
+    except (FloatingPointError, OSError, ImportError, ValueError, RuntimeError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     return 0

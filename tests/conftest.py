@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import jax
 import pytest
 
 # ../shared/kitti beside the checkout (present for developers and CI, absent in a user's clone);
@@ -32,3 +33,19 @@ def semantic_kitti_scan(kitti_root: Path) -> tuple[Path, Path]:
     if not (scan.is_file() and labels.is_file()):
         pytest.skip(f"SemanticKITTI scan not found under {seq}")
     return scan, labels
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compilation_cache(tmp_path_factory):
+    """Programs of one shape compile once per session: the training tests build fresh jitted
+    steps for every run, and a persistent XLA cache (in a fresh folder) serves the repeats."""
+    old = (jax.config.jax_compilation_cache_dir,
+           jax.config.jax_persistent_cache_min_compile_time_secs,
+           jax.config.jax_persistent_cache_min_entry_size_bytes)
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("xla")))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    yield
+    jax.config.update("jax_compilation_cache_dir", old[0])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", old[2])

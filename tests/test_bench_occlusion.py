@@ -19,3 +19,5 @@ def test_bench_occlusion_smoke(kitti_root, capsys):
     assert out["points_per_frame"] > 100_000
     assert out["reference_abs_count_diff"] == {"measured": 0, "obstacle": 0, "self": 0}
     assert out["speedup"] > 1
+    # what is timed is what preprocessing runs
+    assert out["timed_function"] == "occjax.frame.occlude_frame"

@@ -11,12 +11,13 @@ import sys
 import pytest
 
 from occjax import config as config_lib
-from occjax import preprocess
+from occjax import datasets, preprocess
 
-EXPERIMENTS = ("kitti5_occ", "kitti5_raw", "kitti7_occ", "kitti7_raw")
+MODES = ("box_fill", "occ", "occ_obstacle", "occ_self", "raw", "raw_box")
+EXPERIMENTS = tuple(sorted(f"kitti{n}_{m}" for n in (5, 7) for m in MODES))
 
 
-def test_available_configs_are_the_four_experiments():
+def test_available_configs_are_the_experiments():
     assert config_lib.available_configs() == EXPERIMENTS
 
 
@@ -26,16 +27,15 @@ def test_config_loads_round_trips_and_maps_onto_dataclasses(name, arg):
     spec = f"{name}:{arg}" if arg else name
     cfg = config_lib.load_config(spec)
     assert cfg.config_name == name and cfg.config_arg == arg
-    n, mode = int(name[5]), name.split("_")[1]
-    assert cfg.data.num_classes == n
-    assert cfg.model.input_dim == (4 if mode == "occ" else 3)
-    assert cfg.sampling.measured_only == (mode == "raw")
+    n, mode = int(name[5]), name.split("_", 1)[1]
+    assert cfg.data.num_classes == n and cfg.input == mode
+    config_lib.validate_config(cfg)
     data = config_lib.to_json_dict(cfg)
     text = json.dumps(data)
     back = config_lib.from_json_dict(json.loads(text))
     assert config_lib.to_json_dict(back) == data
     # every ground / occlusion number of the config is a field of the dataclasses, and back
-    settings = preprocess.settings_from_config(back)
+    settings = datasets.frame_settings(back)
     assert dataclasses.asdict(settings.ground) == cfg.ground.to_dict()
     assert dataclasses.asdict(settings.occlusion) == cfg.occlusion.to_dict()
     assert settings.num_points == cfg.sampling.num_points
@@ -51,7 +51,7 @@ def test_presets_differ_and_paper_is_full_width():
 
 def test_unknown_name_lists_valid_ones():
     with pytest.raises(
-        config_lib.ConfigError, match="unknown config 'kitti9'.*kitti5_occ, kitti5_raw"
+        config_lib.ConfigError, match="unknown config 'kitti9'.*kitti5_occ, .*kitti7_raw"
     ):
         config_lib.load_config("kitti9")
     with pytest.raises(config_lib.ConfigError, match="unknown config 'common'"):
@@ -97,8 +97,60 @@ def test_overrides():
         config_lib.load_config("kitti7_occ", ["train.epochs"])
 
 
-def test_split_overrides_both_styles():
-    over, rest = config_lib.split_overrides(
-        ["--config", "x", "--set", "a.b=1", "--config.c.d=2", "--set=e=3", "--workdir=w"]
-    )
-    assert over == ["a.b=1", "c.d=2", "e=3"] and rest == ["--config", "x", "--workdir=w"]
+def test_command_line_both_override_styles():
+    parser = config_lib.argument_parser("prog", "test")
+    args, cfg = config_lib.parse_args(
+        parser, ["--config", "kitti7_occ", "--set", "train.epochs=3", "--config.seed=2"])
+    assert cfg.train.epochs == 3 and cfg.seed == 2 and args.config == "kitti7_occ"
+
+
+def test_one_input_field_and_derived_keys_are_refused():
+    """3D vs 4D is config.input alone: the keys that used to encode it are errors naming
+    both keys; raw and occ share one preprocessing cache."""
+    with pytest.raises(config_lib.ConfigError, match="model.input_dim.*input"):
+        config_lib.load_config("kitti7_occ", ["model.input_dim=3"])
+    with pytest.raises(config_lib.ConfigError, match="sampling.measured_only.*input"):
+        config_lib.load_config("kitti7_occ", ["sampling.measured_only=True"])
+    with pytest.raises(config_lib.ConfigError, match="input='bogus'"):
+        config_lib.validate_config(config_lib.load_config("kitti7_occ", ["input='bogus'"]))
+    raw, occ = config_lib.load_config("kitti7_raw"), config_lib.load_config("kitti5_occ")
+    assert preprocess.cache_key("r", "training", datasets.frame_settings(raw)) == (
+        preprocess.cache_key("r", "training", datasets.frame_settings(occ)))
+    legacy = config_lib.to_json_dict(raw)
+    del legacy["input"]
+    legacy["model"]["input_dim"], legacy["sampling"]["measured_only"] = 3, True
+    assert config_lib.from_json_dict(legacy).input == "raw"
+
+
+@pytest.mark.parametrize("override, message", [
+    ("train.batch_size=0", r"train.batch_size=0: must lie in \[1, inf\]"),
+    ("train.batch_size=-1", "train.batch_size=-1"),
+    ("train.epochs=0", "train.epochs=0"),
+    ("train.epochs=2.5", "train.epochs=2.5: must be an integer"),
+    ("eval.batch_size=0", "eval.batch_size=0"),
+    ("sampling.num_points=0", "sampling.num_points=0"),
+    ("train.lr=-1.0", "train.lr=-1.0"),
+    ("sampling.occluded_fraction=1.5", r"sampling.occluded_fraction=1.5: must lie in \[0.0, 1.0\]"),
+    ("model.width=0.0", "model.width"),
+    ("occlusion.step=0.0", "occlusion.step"),
+    ("occlusion.max_pool_rays=0", "occlusion.max_pool_rays"),
+    ("train.augment.scale_min=1.5", "scale_min=1.5 exceeds"),
+    ("data.source='nas'", "data.source='nas'"),
+    ("model.name='resnet'", "model.name='resnet'"),
+])
+def test_bad_numbers_are_refused_before_any_work(override, message):
+    cfg = config_lib.load_config("kitti7_occ", [override])
+    with pytest.raises(config_lib.ConfigError, match=message):
+        config_lib.validate_config(cfg)
+
+
+def test_train_cli_exits_2_fast_on_a_bad_config(tmp_path):
+    import time
+
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "occjax.train", "--config", "kitti7_occ",
+                           "--workdir", str(tmp_path), "--set", "train.batch_size=0"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "train.batch_size=0" in proc.stderr
+    assert "Traceback" not in proc.stderr and time.perf_counter() - t0 < 30
+    assert not any(tmp_path.iterdir())  # nothing written

@@ -10,6 +10,7 @@ from test_occlusion import march, np_ground
 from occjax import inspect as inspector
 from occjax.data.boxes import labels_to_boxes, points_in_boxes
 from occjax.data.kitti import load_frame
+from occjax.frame import FrameSettings, frame_key, occlude_frame
 
 
 def test_inspect_json_matches_independent_computation(kitti_root, capsys, tmp_path):
@@ -38,7 +39,8 @@ def test_inspect_json_matches_independent_computation(kitti_root, capsys, tmp_pa
     velo = loc @ frame.calib.rect_to_velo[:3, :3].T + frame.calib.rect_to_velo[:3, 3]
     np.testing.assert_allclose(bottom, velo[:, 2], atol=2e-2)  # calib tilt: small
 
-    ground = inspector.fit_frame_ground(frame.points)
+    ground = occlude_frame(frame.points, boxes.astype(np.float32), FrameSettings(),
+                           frame_key(0, "000010")).ground
     np.testing.assert_allclose([r["ground_z"] for r in records],
                                np_ground(ground, boxes[:, :2]), atol=1e-3)
     # the estimated ground lies near the box bottoms (the lowest of these boxes stand on it)
@@ -69,3 +71,16 @@ def test_spearman_and_summary():
             for k, f in ((0, 0.0), (1, 0.5), (2, 0.9), (3, 0.1))]
     s = inspector.occlusion_summary(recs)
     assert s["objects"] == 3 and s["spearman"] == 1.0 and s["count"] == {"0": 1, "1": 1, "2": 1}
+
+
+def test_inspect_errors_are_named_not_tracebacks(tmp_path, capsys):
+    (tmp_path / "training" / "velodyne").mkdir(parents=True)
+    assert inspector.main([str(tmp_path)]) == 1
+    assert "no frames" in capsys.readouterr().err
+    (tmp_path / "training" / "velodyne" / "000000.bin").write_bytes(b"\0" * 32)
+    (tmp_path / "training" / "label_2").mkdir()
+    (tmp_path / "training" / "calib").mkdir()
+    (tmp_path / "training" / "label_2" / "000000.txt").write_text("Car 0 0 0\n")
+    assert inspector.main([str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "Traceback" not in err

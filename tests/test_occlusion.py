@@ -21,11 +21,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from occjax import reference
 from occjax.data.boxes import labels_to_boxes, points_in_boxes
 from occjax.data.dataset import pad_scan
 from occjax.data.kitti import load_frame
+from occjax.frame import (
+    FrameSettings,
+    frame_key,
+    object_capacities,
+    occlude_frame,
+    padded_box_count,
+    pool_capacities,
+)
 from occjax.ground import PlaneGround, ground_height
-from occjax.inspect import fit_frame_ground, occlude_frame
 from occjax.occlusion import (
     SOURCE_OBSTACLE,
     SOURCE_SELF,
@@ -33,65 +41,22 @@ from occjax.occlusion import (
     occlude_object,
     occlude_scan,
     ray_stops,
-    sized_config,
 )
 from occjax.sampling import sample_points
 
 CFG = OcclusionConfig()
+SETTINGS = FrameSettings()
+np_ground = reference.ground_height
 
 
 # ----------------------------------------------------------------------------- reference
+# The literal procedure (occjax.reference: NumPy marching, float64 ground from the documented
+# model, independent of the JAX kernels).
 
 
-def np_ground(model, xy):
-    """Ground height, float64, written from the documented model (independent of occjax)."""
-    if model is None:
-        return np.full(xy.shape[:-1], -np.inf)
-    if isinstance(model, PlaneGround):
-        c = np.asarray(model.coef, np.float64)
-        return c[0] * xy[..., 0] + c[1] * xy[..., 1] + c[2]
-    h = np.asarray(model.heights, np.float64)
-    cen = np.asarray(model.bin_centres, np.float64)
-    S = h.shape[0]
-    r = np.hypot(xy[..., 0], xy[..., 1])
-    u = (np.arctan2(xy[..., 1], xy[..., 0]) + np.pi) * (S / (2 * np.pi)) - 0.5
-    f = np.floor(u)
-    w = u - f
-    s0 = np.mod(f.astype(np.int64), S)
-    s1 = np.mod(s0 + 1, S)
-    b0 = np.clip(np.searchsorted(cen, r, side="right") - 1, 0, len(cen) - 2)
-    t = np.clip((r - cen[b0]) / (cen[b0 + 1] - cen[b0]), 0, 1)
-    along = lambda s: (1 - t) * h[s, b0] + t * h[s, b0 + 1]
-    return (1 - w) * along(s0) + w * along(s1)
-
-
-def march(points, boxes, ground, step=0.3, max_range=120.0, self_margin=0.2):
-    """Literal reference. Returns (measured (M,), per box list of (idx, k, x, y, z, self));
-    ``self``: the ray's point lies in the box grown by ``self_margin`` on every side."""
-    p = np.asarray(points, np.float64)[:, :3]
-    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
-    dist = np.linalg.norm(p, axis=1)
-    measured = points_in_boxes(p, boxes).sum(axis=1)
-    inside0 = points_in_boxes(p, boxes, margin=self_margin)
-    found = [[] for _ in boxes]
-    alive = np.nonzero(dist >= 1e-3)[0]
-    k = 1
-    while len(alive):
-        t = dist[alive] + k * step
-        q = p[alive] * (t / dist[alive])[:, None]
-        below = q[:, 2] < np_ground(ground, q[:, :2])
-        ok = ~below & (t <= max_range)
-        alive, q = alive[ok], q[ok]
-        hit = points_in_boxes(q, boxes)
-        for m in range(len(boxes)):
-            sel = hit[m]
-            if sel.any():
-                idx = alive[sel]
-                found[m].append(np.column_stack(
-                    [idx, np.full(len(idx), k), q[sel], inside0[m, idx]]))
-        k += 1
-    found = [np.concatenate(f) if f else np.zeros((0, 6)) for f in found]
-    return measured, found
+def march(points, boxes, ground, self_margin=0.2):
+    return reference.march(points, boxes, ground,
+                           dataclasses.replace(CFG, self_margin=self_margin))
 
 
 def occluded_block(out, m=None):
@@ -124,10 +89,10 @@ def real(kitti_root):
         frame = load_frame(kitti_root, fid)
         labels = [lab for lab in frame.labels if lab.type != "DontCare"]
         boxes = labels_to_boxes(labels, frame.calib).astype(np.float32)
-        # points and boxes padded (scan mask and box mask exercised), shapes shared with the
-        # other real-frame tests
-        ground = fit_frame_ground(frame.points)
-        res = jax.device_get(occlude_frame(frame.points, boxes, ground))
+        # the training path (occjax.frame): scan and boxes padded, capacities on the ladders
+        occ = occlude_frame(frame.points, boxes, SETTINGS, frame_key(0, fid))
+        ground = occ.ground
+        res = jax.device_get(occ.objects)
         meas, found = march(frame.points, boxes, ground)
         out[fid] = (frame, boxes, ground, res, meas, found)
     return out
@@ -178,7 +143,8 @@ def test_default_capacities_do_not_overflow_on_real_frames(kitti_root):
         if not labels:
             continue
         boxes = labels_to_boxes(labels, frame.calib).astype(np.float32)
-        out = jax.device_get(occlude_frame(frame.points, boxes, fit_frame_ground(frame.points)))
+        out = jax.device_get(occlude_frame(frame.points, boxes, SETTINGS,
+                                           frame_key(0, str(fid))).objects)
         assert int(np.asarray(out.n_overflow).sum()) == 0, fid
         worst["rays"] = max(worst["rays"], int(np.asarray(out.n_rays).max()))
         worst["occluded"] = max(worst["occluded"],
@@ -208,14 +174,16 @@ def test_ray_stops_match_marching(real):
     assert np.all(np.abs(stops - ref) <= 1)
 
 
-def test_sized_capacities_equal_fixed_capacities(real):
-    """occlude_frame sizes the capacities to the frame (occlude_scan_sized); the fixed default
+def test_ladder_capacities_equal_fixed_capacities(real):
+    """occlude_frame cuts the capacities to the frame (on the ladders); the fixed default
     capacities of occlude_scan give the same counts and the same occluded points."""
+    slots = []
     for frame, boxes, ground, res, _, _ in real.values():
         scan = pad_scan(frame.points)
         fixed = jax.device_get(occlude_scan(scan.points, scan.mask, boxes, None, ground, CFG))
         m = len(boxes)
-        assert res.points.shape[1] < fixed.points.shape[1]  # the point of sizing
+        assert res.points.shape[1] <= fixed.points.shape[1]
+        slots.append(res.points.shape[1] < fixed.points.shape[1])
         for name in ("n_measured", "n_obstacle", "n_self", "n_overflow", "n_rays"):
             np.testing.assert_array_equal(getattr(res, name)[:m], getattr(fixed, name), name)
         for i in range(m):
@@ -224,6 +192,7 @@ def test_sized_capacities_equal_fixed_capacities(real):
             np.testing.assert_allclose(q_sized, q_fixed, atol=1e-5)
             np.testing.assert_array_equal(s_sized, s_fixed)
             np.testing.assert_array_equal(measured_block(res, i), measured_block(fixed, i))
+    assert any(slots)  # the point of sizing (frame 16's near truck needs the full capacity)
 
 
 def test_self_margin_only_moves_points_between_sources(real):
@@ -247,18 +216,22 @@ def test_self_margin_only_moves_points_between_sources(real):
     assert int(res.n_self[:m].sum() - out.n_self.sum()) > 100  # the margin matters here
 
 
-def test_sized_config_sizes_within_bounds():
-    """Sizes grow from the floor by the growth factor (rounded up to multiples of 256), bounded
-    by the config's capacities."""
-    cfg = OcclusionConfig(max_pool_rays=5000, max_rays_per_object=3000,
-                          max_occluded_per_object=70000)
-    size = lambda n, g=2**0.5: sized_config(cfg, n_candidates=n, growth=g).max_pool_rays
-    assert size(3) == 1024  # the floor
-    # 1024, 1448.2 -> 1536, 2172.2 -> 2304, 3258.3 -> 3328, 4706.5 -> 4864, then the bound
-    assert [size(n) for n in (1024, 1025, 1536, 1537, 2305, 3329, 4864, 4865, 9999)] == [
-        1024, 1536, 1536, 2304, 3328, 4864, 4864, 5000, 5000]
-    assert [size(n, 4.0) for n in (1024, 1025, 4096, 4097)] == [1024, 4096, 4096, 5000]
-    assert sized_config(cfg) == cfg
+def test_capacity_ladders_within_bounds():
+    """Capacities are the smallest ladder rung holding the need, never above the bounds;
+    per-object rays are a quarter of the occluded slots (one rung for both)."""
+    bounds = OcclusionConfig(max_pool_rays=20000, max_rays_per_object=3000,
+                             max_occluded_per_object=70000)
+    pool = lambda n: pool_capacities(bounds, n).max_pool_rays  # noqa: E731
+    assert [pool(n) for n in (0, 1, 4096, 4097, 16384, 16385, 10**6)] == [
+        4096, 4096, 4096, 16384, 16384, 20000, 20000]
+    obj = lambda rays, steps: object_capacities(bounds, bounds, rays, steps)  # noqa: E731
+    c = obj(10, 100)
+    assert (c.max_rays_per_object, c.max_occluded_per_object) == (1024, 4096)
+    c = obj(1025, 100)  # 4 * rays > 4096: next rung
+    assert (c.max_rays_per_object, c.max_occluded_per_object) == (3000, 16384)
+    c = obj(10, 65537)  # beyond the last rung within the bounds: the bounds
+    assert (c.max_rays_per_object, c.max_occluded_per_object) == (3000, 70000)
+    assert [padded_box_count(m) for m in (0, 1, 8, 9, 16, 17, 40)] == [8, 8, 8, 16, 16, 32, 64]
 
 
 def test_long_rays_pool_sizes_and_overflow(real):

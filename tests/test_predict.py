@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from occjax import config as config_lib
-from occjax import predict, preprocess, train
+from occjax import datasets, input_pipeline, metrics, predict, preprocess, train
 from occjax.data import frame_objects, load_frame
 
 FRAMES = tuple(f"{i:06d}" for i in range(8))
@@ -29,11 +29,12 @@ def workdir(kitti_root, tmp_path_factory):
             "data.min_points=0",
         ],
     )
-    settings = preprocess.settings_from_config(cfg)
+    settings = datasets.frame_settings(cfg)
     arrays = preprocess.preprocess_frames(
         kitti_root, FRAMES, settings, cache_dir=tmp_path_factory.mktemp("cache"), progress=False
     )
-    objs = train.to_objects(arrays, cfg)
+    objs = input_pipeline.model_inputs(arrays, input_pipeline.input_mode(cfg.input),
+                                       frame=cfg.data.frame, min_points=0)
     out = tmp_path_factory.mktemp("run")
     train.train_and_evaluate(
         cfg, out, datasets={"train": objs, "val": objs, "test": objs}, progress=False
@@ -49,11 +50,12 @@ def test_predict_frame_matches_the_training_pipeline(kitti_root, workdir):
     assert [r["index"] for r in rows] == [r.index for r in recs]
     assert [r["type"] for r in rows] == [r.type for r in recs]
     # the same probabilities as the best checkpoint on the cached training arrays
-    config, eval_fn, state = predict.load_trained(out)
+    trained = predict.load_trained(out)
     sel = objs.frame_ids == fid
-    probs = np.asarray(eval_fn(state, {"points": objs.points[sel], "mask": objs.mask[sel]}))
+    probs = np.asarray(trained.eval_fn(trained.state, {"points": objs.points[sel],
+                                                       "mask": objs.mask[sel]}))
     by_index = {int(i): p for i, p in zip(objs.index[sel], probs, strict=True)}
-    names = train.run_class_names(7)
+    names = metrics.run_class_names(7)
     for r in rows:
         assert sum(r["probs"].values()) == pytest.approx(1.0, abs=1e-5)
         assert r["probability"] == max(r["probs"].values())
@@ -81,3 +83,21 @@ def test_predict_cli_prints_one_line_per_object(kitti_root, workdir, capsys):
         timeout=120,
     )
     assert bad.returncode == 2 and "usage: python -m occjax.predict" in bad.stderr
+    # the unlabelled testing split needs --labels
+    assert predict.main([str(out), str(kitti_root), "0", "--split", "testing"]) == 1
+    assert "--labels" in capsys.readouterr().err
+
+
+def test_predict_names_a_config_that_no_longer_fits_its_checkpoint(workdir, tmp_path, capsys):
+    import json
+    import shutil
+
+    out, _, _ = workdir
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    cfg = json.loads((copy / "config.json").read_text())
+    cfg["input"] = "raw"  # 3 input channels; the checkpoint has 4
+    (copy / "config.json").write_text(json.dumps(cfg))
+    assert predict.main([str(copy), "unused-root", "2"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "input_tnet" in err and "Traceback" not in err

@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from occjax.bench import quality as q
-from occjax.data.synthetic import SceneConfig, SensorConfig, write_frame_data
-from occjax.data.synthetic import raycast as rc
-from occjax.data.synthetic import scene as sc
-from occjax.data.synthetic import shapes as sh
-from occjax.data.synthetic import terrain as tr
 from occjax.ground import PlaneGround
+from occjax.synthetic import SceneConfig, SensorConfig, write_frame_data
+from occjax.synthetic import raycast as rc
+from occjax.synthetic import scene as sc
+from occjax.synthetic import shapes as sh
+from occjax.synthetic import terrain as tr
 
 
 def test_recall_counts_points_within_one_step():

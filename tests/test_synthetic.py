@@ -12,7 +12,7 @@ import pytest
 
 from occjax.data import build_index, labels_to_boxes, load_frame, points_in_boxes
 from occjax.data.kitti import KittiFormatError
-from occjax.data.synthetic import (
+from occjax.synthetic import (
     CLUTTER_ID,
     GROUND_ID,
     SceneConfig,
@@ -23,9 +23,9 @@ from occjax.data.synthetic import (
     read_manifest,
     render_frame,
 )
-from occjax.data.synthetic import raycast as rc
-from occjax.data.synthetic import scene as sc
-from occjax.data.synthetic import terrain as tr
+from occjax.synthetic import raycast as rc
+from occjax.synthetic import scene as sc
+from occjax.synthetic import terrain as tr
 
 SEED = 7
 NUM_FRAMES = 8
@@ -483,7 +483,7 @@ def test_class_shares_are_configurable():
 
 
 def test_config_overrides_from_the_command_line():
-    from occjax.data.synthetic.generate import config_with
+    from occjax.synthetic.generate import config_with
 
     cfg = config_with(SceneConfig(), ["objects_in_view=[4, 10]", "sensor.azimuth_resolution=0.3"])
     assert cfg.objects_in_view == (4, 10) and cfg.sensor.azimuth_resolution == 0.3

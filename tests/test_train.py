@@ -23,23 +23,6 @@ from occjax import input_pipeline, train  # noqa: E402
 TIMING = ("samples_per_second", "train_seconds")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def compilation_cache(tmp_path_factory):
-    """Runs of one shape compile once: a persistent XLA cache shared by this module's runs."""
-    old = (
-        jax.config.jax_compilation_cache_dir,
-        jax.config.jax_persistent_cache_min_compile_time_secs,
-        jax.config.jax_persistent_cache_min_entry_size_bytes,
-    )
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("xla")))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    yield
-    jax.config.update("jax_compilation_cache_dir", old[0])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", old[2])
-
-
 def _datasets(num_points: int = 32):
     return {
         "train": shapes_dataset(96, num_points, 0),
@@ -131,7 +114,7 @@ def test_learning_rate_step_decay_with_floor():
     cfg = tiny_config().train
     cfg.lr, cfg.batch_size, cfg.lr_decay_every_samples, cfg.lr_decay_rate = 1e-3, 10, 100, 0.1
     cfg.lr_min = 2e-6
-    sched = train.learning_rate_schedule(cfg, steps_per_epoch=5)
+    sched = train.learning_rate_schedule(cfg)
     got = [float(sched(s)) for s in (0, 9, 10, 19, 20, 30, 1000)]
     np.testing.assert_allclose(got, [1e-3, 1e-3, 1e-4, 1e-4, 1e-5, 2e-6, 2e-6], rtol=1e-5)
 
@@ -163,9 +146,8 @@ def test_batch_norm_train_vs_eval(full_run):
     """Train steps update running averages; eval uses them (a sample's output does not depend
     on the other samples of its batch)."""
     cfg = tiny_config()
-    model = train.make_model(cfg.model, 3, jax.random.key(0))
-    model_def, params, stats = train.split_model(model)
-    tx, _ = train.make_optimizer(cfg.train, 6)
+    model_def, params, stats = train.build_model(cfg, jax.random.key(0))
+    tx, _ = train.make_optimizer(cfg.train)
     aug = input_pipeline.AugmentConfig(**cfg.train.augment.to_dict())
     mesh = train.make_mesh()
     step, ev = train.compile_steps(
@@ -208,9 +190,8 @@ SHARDED = textwrap.dedent(
     objs = shapes_dataset(64, 32, 0)
     out = {{}}
     for name, devices in (("one", jax.devices()[:1]), ("four", jax.devices())):
-        model = train.make_model(cfg.model, 3, jax.random.key(0))
-        model_def, params, stats = train.split_model(model)
-        tx, _ = train.make_optimizer(cfg.train, 4)
+        model_def, params, stats = train.build_model(cfg, jax.random.key(0))
+        tx, _ = train.make_optimizer(cfg.train)
         aug = input_pipeline.AugmentConfig(**cfg.train.augment.to_dict())
         mesh = train.make_mesh(devices)
         step, ev = train.compile_steps(

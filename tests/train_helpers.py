@@ -55,11 +55,12 @@ def tiny_config(num_classes: int = 3, epochs: int = 4) -> ml_collections.ConfigD
     c.seed = 0
     c.config_name = "tiny"
     c.config_arg = ""
-    c.data = ml_collections.ConfigDict({"num_classes": num_classes})
+    c.input = "occ"
+    c.data = ml_collections.ConfigDict({"num_classes": num_classes, "min_points": 1,
+                                        "frame": "centred"})
     c.model = ml_collections.ConfigDict(
         {
             "name": "pointnet",
-            "input_dim": 4,
             "width": 0.0625,
             "dropout_rate": 0.3,
             "regularizer_weight": 0.001,
@@ -74,7 +75,7 @@ def tiny_config(num_classes: int = 3, epochs: int = 4) -> ml_collections.ConfigD
             "lr_decay_every_samples": 2000,
             "lr_min": 1e-5,
             "class_weighting": "none",
-            "log_every_steps": 4,
+            "host_sync_every_steps": 4,
             "augment": {
                 "rotate": True,
                 "scale_min": 0.9,

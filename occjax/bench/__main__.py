@@ -10,6 +10,7 @@ BENCHMARKS = {
     "occlusion": "ground + occlusion of every labelled object against the NumPy reference",
     "train": "PointNet train / inference throughput against a PyTorch reference",
     "quality": "occlusion augmentation against the synthetic scenes' hidden ground truth",
+    "realism": "synthetic scenes against real KITTI: box sizes, point counts, shapes per class",
 }
 
 
@@ -23,7 +24,11 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         return 0
     module = importlib.import_module(f"occjax.bench.{argv[0]}")
-    return int(module.main(argv[1:]) or 0)
+    try:
+        return int(module.main(argv[1:]) or 0)
+    except (OSError, ValueError) as err:  # KittiFormatError, ConfigError are ValueErrors
+        print(f"error: {err}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

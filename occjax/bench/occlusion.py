@@ -3,12 +3,13 @@
 ``python -m occjax.bench occlusion [--kitti ROOT] [--json] [--frames N] [--reference-frames R]``
 
 For each of the first N frames of ROOT (default ``../shared/kitti`` beside the repository where
-present, else a synthetic dataset from ``occjax.data.synthetic.generate_dataset``): the JAX path
-(``fit_ground`` + ``occlude_scan`` of all non-DontCare boxes, compiled beforehand, scans padded
-to shared shapes) is timed per frame (median of ``--repeats``); the literal NumPy reference of
-the paper's procedure (march every point of the scan k = 1, 2, ... until below the ground or past
-max_range, keep the steps inside each box; the ground from the same fitted model) runs on the
-first R frames (it takes seconds per frame) and its counts are compared with the JAX ones.
+present, else a synthetic dataset from ``occjax.synthetic.generate_dataset``):
+``occjax.frame.occlude_frame`` -- the function training's preprocessing calls, with its capacity
+ladders -- is timed per frame (median of ``--repeats``; ground + occlusion, padding and transfer
+included) after a first pass that compiles every shape (``compile_s``, ``programs``). The literal
+NumPy reference (``occjax.reference.reference_counts``: march every ray until below the ground or
+past max_range, with the ground from the same fitted model) runs on the first R frames and its
+counts are compared with the JAX ones.
 """
 
 from __future__ import annotations
@@ -23,78 +24,29 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from occjax.data.dataset import frame_objects, list_frames, pad_scan
+from occjax.data.dataset import frame_objects, list_frames
 from occjax.data.kitti import load_frame
-from occjax.ground import PolarGround
-from occjax.inspect import fit_frame_ground, occlude_frame
-from occjax.occlusion import OcclusionConfig
+from occjax.frame import FrameSettings, frame_key, occlude_frame
+from occjax.reference import reference_counts
 
 REPO = Path(__file__).resolve().parents[2]
+TIMED = f"{occlude_frame.__module__}.{occlude_frame.__qualname__}"
 
 
-# --------------------------------------------------------------------------- NumPy reference
+_PROGRAMS = [0]
 
 
-def reference_ground_height(model, xy: np.ndarray) -> np.ndarray:
-    """Ground height of a PolarGround / PlaneGround at xy (..., 2), float64 NumPy."""
-    if not isinstance(model, PolarGround):
-        c = np.asarray(model.coef, np.float64)
-        return c[0] * xy[..., 0] + c[1] * xy[..., 1] + c[2]
-    h = np.asarray(model.heights, np.float64)
-    centres = np.asarray(model.bin_centres, np.float64)
-    sectors = h.shape[0]
-    r = np.hypot(xy[..., 0], xy[..., 1])
-    u = (np.arctan2(xy[..., 1], xy[..., 0]) + np.pi) * (sectors / (2 * np.pi)) - 0.5
-    f = np.floor(u)
-    w = u - f
-    s0 = np.mod(f.astype(np.int64), sectors)
-    s1 = np.mod(s0 + 1, sectors)
-    b0 = np.clip(np.searchsorted(centres, r, side="right") - 1, 0, len(centres) - 2)
-    t = np.clip((r - centres[b0]) / (centres[b0 + 1] - centres[b0]), 0.0, 1.0)
-    return (1 - w) * ((1 - t) * h[s0, b0] + t * h[s0, b0 + 1]) + w * (
-        (1 - t) * h[s1, b0] + t * h[s1, b0 + 1]
-    )
+def _on_duration(event: str, duration: float, **kwargs) -> None:
+    if event == "/jax/core/compile/backend_compile_duration":
+        _PROGRAMS[0] += 1
 
 
-def _in_boxes(q: np.ndarray, boxes: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    rel = q[None, :, :] - boxes[:, None, :3]
-    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
-    u = c * rel[..., 0] + s * rel[..., 1]
-    v = -s * rel[..., 0] + c * rel[..., 1]
-    return ((np.abs(u) <= boxes[:, 3, None] / 2 + margin)
-            & (np.abs(v) <= boxes[:, 4, None] / 2 + margin)
-            & (np.abs(rel[..., 2]) <= boxes[:, 5, None] / 2 + margin))
+def count_programs() -> int:
+    """Programs XLA compiled (or loaded from the persistent cache) so far in this process."""
+    return _PROGRAMS[0]
 
 
-def reference_counts(points: np.ndarray, boxes: np.ndarray, ground,
-                     config: OcclusionConfig | None = None) -> np.ndarray:
-    """(M, 3) measured, obstacle-occluded and self-occluded counts by marching every ray.
-
-    A ray self-occludes where its point lies in the box grown by ``config.self_margin``."""
-    config = OcclusionConfig() if config is None else config
-    p = np.asarray(points, np.float64)[:, :3]
-    boxes = np.asarray(boxes, np.float64)
-    dist = np.linalg.norm(p, axis=1)
-    inside0 = _in_boxes(p, boxes, config.self_margin)  # rays that self-occlude
-    counts = np.zeros((len(boxes), 3), np.int64)
-    counts[:, 0] = _in_boxes(p, boxes).sum(axis=1)
-    alive = np.nonzero(dist >= config.min_point_distance)[0]
-    k = 1
-    while len(alive):
-        t = dist[alive] + k * config.step
-        q = p[alive] * (t / dist[alive])[:, None]
-        ok = (q[:, 2] >= reference_ground_height(ground, q[:, :2])) & (t <= config.max_range)
-        alive, q = alive[ok], q[ok]
-        hit = _in_boxes(q, boxes)
-        for m in range(len(boxes)):
-            own = inside0[m, alive[hit[m]]]
-            counts[m, 1] += int((~own).sum())
-            counts[m, 2] += int(own.sum())
-        k += 1
-    return counts
-
-
-# --------------------------------------------------------------------------- benchmark
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 
 def default_root() -> Path:
@@ -102,25 +54,20 @@ def default_root() -> Path:
     if (shared / "training" / "velodyne").is_dir():
         return shared
     try:
-        from occjax.data.synthetic import generate_dataset
+        from occjax.synthetic import generate_dataset
     except ImportError as err:  # pragma: no cover - depends on the checkout
-        raise SystemExit(
-            f"no ../shared/kitti and no synthetic generator ({err}); pass --kitti ROOT"
-        ) from err
+        raise SystemExit(f"no ../shared/kitti and no synthetic generator ({err}); pass --kitti "
+                         "ROOT") from err
     out = Path(tempfile.gettempdir()) / "occjax_bench_synthetic"
     return Path(generate_dataset(out, 8, seed=0, progress=False))
 
 
-def _jax_frame(points, boxes, config):
-    """(ground, OccludedObject, seconds in padding + transfer + ground fit, in the occlusion).
-
-    The scan is padded and put on the device once for both (``pad_scan``)."""
+def _jax_frame(frame_id: str, points, boxes, settings: FrameSettings):
+    """(FrameOcclusion, seconds) of the training path's ground + occlusion of one frame."""
     t0 = time.perf_counter()
-    scan = pad_scan(points)
-    ground = jax.block_until_ready(fit_frame_ground(scan))
-    t1 = time.perf_counter()
-    out = jax.block_until_ready(occlude_frame(scan, boxes, ground, config))
-    return ground, out, t1 - t0, time.perf_counter() - t1
+    occ = jax.block_until_ready(occlude_frame(points, boxes, settings,
+                                              frame_key(settings.seed, frame_id)))
+    return occ, time.perf_counter() - t0
 
 
 def main(argv=None) -> int:
@@ -134,7 +81,8 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
     root = args.kitti if args.kitti is not None else default_root()
-    config = OcclusionConfig()
+    settings = FrameSettings()
+    config = settings.occlusion
     frames = []
     for frame_id in list_frames(root)[: args.frames]:
         frame = load_frame(root, frame_id)
@@ -145,21 +93,20 @@ def main(argv=None) -> int:
         raise SystemExit(f"no labelled frames under {root}")
 
     t0 = time.perf_counter()
-    for _, points, boxes in frames:  # compile every shape first
-        _jax_frame(points, boxes, config)
+    programs0 = count_programs()
+    for frame_id, points, boxes in frames:  # compile every shape first
+        _jax_frame(frame_id, points, boxes, settings)
     compile_s = time.perf_counter() - t0
+    programs = count_programs() - programs0
 
-    ms, ground_ms, occ_ms, results = [], [], [], []
-    for _, points, boxes in frames:
+    ms, results = [], []
+    for frame_id, points, boxes in frames:
         times = []
         for _ in range(args.repeats):
-            ground, out, t_ground, t_occ = _jax_frame(points, boxes, config)
-            times.append((t_ground + t_occ, t_ground, t_occ))
-        med = 1000 * np.median(np.array(times), axis=0)
-        ms.append(float(med[0]))
-        ground_ms.append(float(med[1]))
-        occ_ms.append(float(med[2]))
-        results.append((ground, jax.device_get(out)))
+            occ, seconds = _jax_frame(frame_id, points, boxes, settings)
+            times.append(seconds)
+        ms.append(float(1000 * np.median(times)))
+        results.append((occ.ground, jax.device_get(occ.objects)))
 
     ref_ms, ref_objects, diffs = [], 0, []
     n_ref = len(frames) if args.reference_frames is None else args.reference_frames
@@ -186,9 +133,9 @@ def main(argv=None) -> int:
         "ms_per_frame": float(np.mean(ms)),
         "ms_per_frame_median": float(np.median(ms)),
         "ms_per_frame_max": float(np.max(ms)),
-        "ground_ms_per_frame": float(np.mean(ground_ms)),
-        "occlusion_ms_per_frame": float(np.mean(occ_ms)),
+        "timed_function": TIMED,
         "compile_s": compile_s,
+        "programs": programs,
         "reference_frames": n_ref,
         "reference_objects": ref_objects,
         "reference_ms_per_frame": reference_ms,
@@ -201,8 +148,9 @@ def main(argv=None) -> int:
         "n_occluded_points": int(sum(
             int(np.asarray(o.n_obstacle).sum() + np.asarray(o.n_self).sum()) for _, o in results
         )),
-        "note": (f"timings include ground fitting; the NumPy reference ran on the first {n_ref} "
-                 f"of {len(frames)} frames, speedup compares the same frames"),
+        "note": (f"timings are {TIMED} (ground + occlusion, as preprocessing runs it); the "
+                 f"NumPy reference ran on the first {n_ref} of {len(frames)} frames, speedup "
+                 "compares the same frames"),
     }
     if args.json:
         print(json.dumps(summary))

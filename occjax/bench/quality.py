@@ -177,8 +177,8 @@ def true_polar_ground(terrain: np.ndarray, config):
     sector-centre azimuths and bin-centre ranges (the model's own interpolation in between)."""
     import jax.numpy as jnp
 
-    from occjax.data.synthetic.terrain import terrain_height
     from occjax.ground import PolarGround
+    from occjax.synthetic.terrain import terrain_height
 
     edges = np.asarray(config.bin_edges(), np.float64)
     centres = 0.5 * (edges[1:] + edges[:-1])
@@ -224,7 +224,7 @@ def evaluate_frame(
     from occjax import occlusion
     from occjax.data.boxes import labels_to_boxes
     from occjax.data.kitti import load_frame
-    from occjax.data.synthetic import load_groundtruth
+    from occjax.synthetic import load_groundtruth
 
     ground_config = ground_config or gr.GroundConfig()
     occlusion_config = occlusion_config or occlusion.OcclusionConfig()
@@ -325,9 +325,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
 
-    from occjax.data.synthetic import MANIFEST_NAME, generate_dataset, read_manifest
     from occjax.ground import GroundConfig
     from occjax.occlusion import OcclusionConfig
+    from occjax.synthetic import MANIFEST_NAME, generate_dataset, read_manifest
 
     start = time.perf_counter()
     tmp = None
@@ -343,7 +343,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
             return 2
     manifest = read_manifest(root)
-    from occjax.data.synthetic.generate import frame_complete
+    from occjax.synthetic.generate import frame_complete
 
     ids = [f"{i:06d}" for i in range(args.frames) if frame_complete(root, f"{i:06d}")]
     gen_seconds = time.perf_counter() - start

@@ -1,4 +1,4 @@
-"""KITTI object data: files, boxes, class maps, splits, dataset index (and synthetic scenes)."""
+"""KITTI object data: files, boxes, class maps, splits, dataset index."""
 
 from occjax.data.boxes import (
     box_bottom_z,
@@ -17,7 +17,6 @@ from occjax.data.dataset import (
     build_index,
     find_kitti_root,
     frame_objects,
-    frames_for_split,
     list_frames,
     object_samples,
 )

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import NamedTuple
 
@@ -23,11 +23,9 @@ from occjax.data.kitti import (
     Frame,
     KittiFormatError,
     frame_paths,
-    load_frame,
     read_calib,
     read_labels,
 )
-from occjax.data.splits import read_split_file
 
 DEFAULT_KITTI_DIR = Path("data/kitti")
 
@@ -50,31 +48,33 @@ def find_kitti_root(explicit: str | os.PathLike | None = None) -> Path | None:
 
 
 def list_frames(root: str | os.PathLike, split: str = "training") -> tuple[str, ...]:
-    """Sorted 6-digit ids of the frames with a velodyne scan under ``root/split``."""
+    """Sorted ids (6 digits in KITTI) of the frames with a velodyne scan under ``root/split``.
+
+    Only ``<digits>.bin`` files count: hidden files, macOS resource forks (``._000001.bin``) and
+    any other name are skipped.
+    """
     velodyne = Path(root) / split / "velodyne"
     if not velodyne.is_dir():
         raise KittiFormatError(velodyne, "velodyne directory not found")
-    return tuple(sorted(p.stem for p in velodyne.glob("*.bin")))
-
-
-def frames_for_split(root: str | os.PathLike, split_name: str | None) -> tuple[str, ...]:
-    """Frame ids of ``ImageSets/<split_name>.txt`` when given, else every training frame."""
-    if split_name is None:
-        return list_frames(root)
-    return read_split_file(Path(root) / "ImageSets" / f"{split_name}.txt")
+    return tuple(
+        sorted(
+            p.stem
+            for p in velodyne.glob("*.bin")
+            if p.stem.isascii() and p.stem.isdigit() and p.is_file()
+        )
+    )
 
 
 @dataclasses.dataclass(frozen=True)
 class ObjectRecord:
     """One labelled object of a frame (no points; cheap to keep for a whole dataset).
 
-    ``index`` is the object's position among the frame's non-DontCare labels; ``label_line`` its
-    1-based line in the label file. ``class_id`` is IGNORED (-1) for objects that take no part.
+    ``index`` is the object's position among the frame's non-DontCare labels; ``class_id`` is
+    IGNORED (-1) for objects that take no part.
     """
 
     frame_id: str
     index: int
-    label_line: int
     type: str
     class_id: int
     truncated: float
@@ -101,20 +101,19 @@ def frame_objects(
     frame: Frame, num_classes: int = 7, person_sitting: str = "drop"
 ) -> list[ObjectRecord]:
     """Records of a frame's non-DontCare objects, in label-file order."""
-    kept = [(line, lab) for line, lab in enumerate(frame.labels, start=1) if lab.type != "DontCare"]
-    boxes = labels_to_boxes([lab for _, lab in kept], frame.calib)
+    kept = [lab for lab in frame.labels if lab.type != "DontCare"]
+    boxes = labels_to_boxes(kept, frame.calib)
     return [
         ObjectRecord(
             frame_id=frame.frame_id,
             index=i,
-            label_line=line,
             type=lab.type,
             class_id=class_index(lab.type, num_classes, person_sitting),
             truncated=lab.truncated,
             occluded=lab.occluded,
             box=tuple(float(v) for v in box),
         )
-        for i, ((line, lab), box) in enumerate(zip(kept, boxes, strict=True))
+        for i, (lab, box) in enumerate(zip(kept, boxes, strict=True))
     ]
 
 
@@ -152,10 +151,6 @@ class KittiIndex:
     @property
     def ignored(self) -> int:
         return sum(o.class_id == IGNORED for o in self.objects)
-
-    def iter_frames(self) -> Iterator[Frame]:
-        for frame_id in self.frame_ids:
-            yield load_frame(self.root, frame_id, self.split)
 
 
 def build_index(

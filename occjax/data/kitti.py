@@ -168,18 +168,49 @@ def write_velodyne(path: str | os.PathLike, points: np.ndarray) -> None:
 # ------------------------------------------------------------------------------------------ labels
 
 
-def _parse_floats(path: Path, line_no: int, name: str, tokens: Sequence[str]) -> list[float]:
+def _read_lines(path: Path, what: str) -> list[str]:
+    """The lines of a UTF-8 text file, split at newlines only (numbered as ``grep -n`` does)."""
+    if not path.is_file():
+        raise KittiFormatError(path, f"{what} file not found")
+    raw = path.read_bytes()
+    try:
+        return raw.decode("utf-8").split("\n")
+    except UnicodeDecodeError as err:
+        line_no = raw.count(b"\n", 0, err.start) + 1
+        raise KittiFormatError(path, f"not UTF-8 text: {err.reason}", line=line_no) from None
+
+
+def _parse_floats(path: Path, line_no: int, what: str, tokens: Sequence[str]) -> list[float]:
+    """``tokens`` as floats; ``what`` ("field 'bbox'", "key 'P2'") names them in errors."""
     try:
         values = [float(t) for t in tokens]
     except ValueError as err:
-        raise KittiFormatError(path, f"field {name!r}: {err}", line=line_no) from None
+        raise KittiFormatError(path, f"{what}: {err}", line=line_no) from None
     if not all(np.isfinite(values)):
-        raise KittiFormatError(path, f"field {name!r} is not finite: {tokens}", line=line_no)
+        raise KittiFormatError(path, f"{what} is not finite: {list(tokens)}", line=line_no)
     return values
 
 
+# (name, first token, end token) of the numeric fields of a label line, devkit order.
+_LABEL_FIELDS = (
+    ("truncated", 1, 2),
+    ("occluded", 2, 3),
+    ("alpha", 3, 4),
+    ("bbox", 4, 8),
+    ("dimensions", 8, 11),
+    ("location", 11, 14),
+    ("rotation_y", 14, 15),
+    ("score", 15, 16),
+)
+
+
 def parse_label_line(line: str, *, path: str | os.PathLike = "<string>", line_no: int = 1):
-    """Parses one label line (15 fields, or 16 with a score) into an :class:`ObjectLabel`."""
+    """Parses one label line (15 fields, or 16 with a score) into an :class:`ObjectLabel`.
+
+    Besides the field count, type and finite numbers it checks ``truncated`` in [0, 1],
+    ``occluded`` in 0..3 (DontCare may use -1 for both, as the devkit does) and positive
+    dimensions (not required of DontCare, whose dimensions are -1).
+    """
     path = Path(path)
     tokens = line.split()
     if len(tokens) not in (15, 16):
@@ -191,45 +222,49 @@ def parse_label_line(line: str, *, path: str | os.PathLike = "<string>", line_no
         raise KittiFormatError(
             path, f"unknown object type {kind!r}; known: {', '.join(KITTI_TYPES)}", line=line_no
         )
-    truncated, occluded, alpha = _parse_floats(
-        path, line_no, "truncated/occluded/alpha", tokens[1:4]
-    )
-    if occluded != int(occluded) or int(occluded) not in (-1, 0, 1, 2, 3):
+    fields = {
+        name: _parse_floats(path, line_no, f"field {name!r}", tokens[start:end])
+        for name, start, end in _LABEL_FIELDS
+    }
+    dont_care = kind == "DontCare"
+    (truncated,), (occluded,), dims = fields["truncated"], fields["occluded"], fields["dimensions"]
+    if not (0.0 <= truncated <= 1.0 or (dont_care and truncated == -1.0)):
         raise KittiFormatError(
-            path, f"field 'occluded' must be -1..3, got {tokens[2]}", line=line_no
+            path,
+            f"field 'truncated' must be in [0, 1] (-1 for DontCare), got {tokens[1]}",
+            line=line_no,
         )
-    bbox = _parse_floats(path, line_no, "bbox", tokens[4:8])
-    dims = _parse_floats(path, line_no, "dimensions", tokens[8:11])
-    loc = _parse_floats(path, line_no, "location", tokens[11:14])
-    (rot_y,) = _parse_floats(path, line_no, "rotation_y", tokens[14:15])
-    score = _parse_floats(path, line_no, "score", tokens[15:16])[0] if len(tokens) == 16 else None
-    if kind != "DontCare" and min(dims) <= 0:
+    if occluded not in (0, 1, 2, 3) and not (dont_care and occluded == -1):
         raise KittiFormatError(
-            path, f"non-positive box dimensions (h, w, l) = {dims}", line=line_no
+            path,
+            f"field 'occluded' must be 0, 1, 2 or 3 (-1 for DontCare), got {tokens[2]}",
+            line=line_no,
+        )
+    if not dont_care and min(dims) <= 0:
+        raise KittiFormatError(
+            path, f"field 'dimensions': non-positive box size (h, w, l) = {dims}", line=line_no
         )
     return ObjectLabel(
         type=kind,
         truncated=truncated,
         occluded=int(occluded),
-        alpha=alpha,
-        bbox=tuple(bbox),
+        alpha=fields["alpha"][0],
+        bbox=tuple(fields["bbox"]),
         dimensions=tuple(dims),
-        location=tuple(loc),
-        rotation_y=rot_y,
-        score=score,
+        location=tuple(fields["location"]),
+        rotation_y=fields["rotation_y"][0],
+        score=fields["score"][0] if fields["score"] else None,
     )
 
 
 def read_labels(path: str | os.PathLike) -> tuple[ObjectLabel, ...]:
     """Reads a ``label_2/*.txt`` file; blank lines are skipped, every other line must parse."""
     path = Path(path)
-    if not path.is_file():
-        raise KittiFormatError(path, "label file not found")
-    labels = []
-    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
-        if line.strip():
-            labels.append(parse_label_line(line, path=path, line_no=line_no))
-    return tuple(labels)
+    return tuple(
+        parse_label_line(line, path=path, line_no=line_no)
+        for line_no, line in enumerate(_read_lines(path, "label"), start=1)
+        if line.strip()
+    )
 
 
 def write_labels(path: str | os.PathLike, labels: Sequence[ObjectLabel]) -> None:
@@ -240,33 +275,70 @@ def write_labels(path: str | os.PathLike, labels: Sequence[ObjectLabel]) -> None
 
 # ------------------------------------------------------------------------------------------- calib
 
+# Value counts of the keys of an object-benchmark calib file; other keys may hold any count.
+_CALIB_SIZES = {
+    "P0": 12,
+    "P1": 12,
+    "P2": 12,
+    "P3": 12,
+    "R0_rect": 9,
+    "Tr_velo_to_cam": 12,
+    "Tr_imu_to_velo": 12,
+}
 _CALIB_SHAPES = {"P2": (3, 4), "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
+# Largest |R R^T - I| entry and |det R - 1| accepted for the rotations (KITTI's: < 1e-7).
+RIGID_TOLERANCE = 1e-3
+
+
+def _check_rotation(path: Path, line_no: int, key: str, rotation: np.ndarray) -> None:
+    """Raises KittiFormatError unless the (3, 3) ``rotation`` is orthonormal with det +1."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        orthogonality = float(np.abs(rotation @ rotation.T - np.eye(3)).max())
+        det = float(np.linalg.det(rotation))
+    if not (orthogonality <= RIGID_TOLERANCE and abs(det - 1.0) <= RIGID_TOLERANCE):
+        raise KittiFormatError(
+            path,
+            f"key {key!r}: rotation is not rigid (max |R R^T - I| = {orthogonality:.3g}, "
+            f"det = {det:.6g}; tolerance {RIGID_TOLERANCE:g})",
+            line=line_no,
+        )
 
 
 def read_calib(path: str | os.PathLike) -> Calib:
-    """Reads a ``calib/*.txt`` file; P2, R0_rect and Tr_velo_to_cam are required."""
+    """Reads a ``calib/*.txt`` file of ``KEY: values`` lines; P2, R0_rect, Tr_velo_to_cam required.
+
+    Every key appears once and holds finite numbers (the count its matrix needs, for the keys of
+    the object benchmark); the rotations of R0_rect and Tr_velo_to_cam must be rigid within
+    ``RIGID_TOLERANCE``, so ``Calib.rect_to_velo`` always exists.
+    """
     path = Path(path)
-    if not path.is_file():
-        raise KittiFormatError(path, "calib file not found")
-    entries: dict[str, tuple[int, list[str]]] = {}
-    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
+    entries: dict[str, tuple[int, list[float]]] = {}
+    for line_no, line in enumerate(_read_lines(path, "calib"), start=1):
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")
+        key = key.strip()
         if not sep:
             raise KittiFormatError(path, f"expected 'KEY: values', got {line[:40]!r}", line=line_no)
-        entries[key.strip()] = (line_no, rest.split())
-    matrices = {}
-    for key, shape in _CALIB_SHAPES.items():
-        if key not in entries:
-            raise KittiFormatError(path, f"missing key {key!r}")
-        line_no, tokens = entries[key]
-        size = shape[0] * shape[1]
+        if len(key.split()) != 1:
+            raise KittiFormatError(path, f"malformed key {key[:40]!r}", line=line_no)
+        if key in entries:
+            raise KittiFormatError(
+                path, f"key {key!r} repeated (first on line {entries[key][0]})", line=line_no
+            )
+        tokens = rest.split()
+        size = _CALIB_SIZES.get(key, len(tokens))
         if len(tokens) != size:
             raise KittiFormatError(
                 path, f"key {key!r}: expected {size} values, found {len(tokens)}", line=line_no
             )
-        matrices[key] = np.asarray(_parse_floats(path, line_no, key, tokens)).reshape(shape)
+        entries[key] = (line_no, _parse_floats(path, line_no, f"key {key!r}", tokens))
+    for key in _CALIB_SHAPES:
+        if key not in entries:
+            raise KittiFormatError(path, f"missing key {key!r}")
+    matrices = {key: np.reshape(entries[key][1], shape) for key, shape in _CALIB_SHAPES.items()}
+    for key in ("R0_rect", "Tr_velo_to_cam"):
+        _check_rotation(path, entries[key][0], key, matrices[key][:, :3])
     return Calib(**matrices)
 
 

@@ -295,10 +295,13 @@ class PointNet(nnx.Module):
       num_classes: C.
       width: multiplier for every hidden width (1.0 = paper widths).
       dropout_rate: dropout probability after the classifier FC layers (paper: 0.3).
+      global_dim: G, per-sample global features (e.g. the box's l, w, h) concatenated to the
+        pooled feature before the classifier head; 0 = none.
       rngs: ``nnx.Rngs`` with a ``params`` and a ``dropout`` stream (or a default one).
 
-    ``__call__(points (B, N, D) f32, mask (B, N) bool, *, dropout_key=None)`` returns
-    ``(logits (B, C) f32, feature_transform (B, F, F) f32)`` with F = ``self.feature_dim``.
+    ``__call__(points (B, N, D) f32, mask (B, N) bool, *, global_features=None (B, G) f32,
+    dropout_key=None)`` returns ``(logits (B, C) f32, feature_transform (B, F, F) f32)`` with
+    F = ``self.feature_dim``.
     ``dropout_key`` (a PRNG key) overrides the model's own dropout stream, which lets a
     functional train step pass ``fold_in(rng, step)``. ``model.train()`` / ``model.eval()``
     switch batch norm (batch vs running statistics) and dropout.
@@ -311,6 +314,7 @@ class PointNet(nnx.Module):
         *,
         width: float = 1.0,
         dropout_rate: float = 0.3,
+        global_dim: int = 0,
         rngs: nnx.Rngs,
     ):
         if input_dim < 1 or num_classes < 2:
@@ -322,6 +326,7 @@ class PointNet(nnx.Module):
         self.input_dim = input_dim
         self.num_classes = num_classes
         self.width = width
+        self.global_dim = int(global_dim)
         mlp1 = tuple(scaled_width(c, width) for c in MLP1)
         mlp2 = tuple(scaled_width(c, width) for c in MLP2[1:])
         head = tuple(scaled_width(c, width) for c in HEAD_FC)
@@ -330,7 +335,7 @@ class PointNet(nnx.Module):
         self.mlp1 = SharedMLP(input_dim, mlp1, rngs=rngs)
         self.feature_tnet = TNet(self.feature_dim, width=width, rngs=rngs)
         self.mlp2 = SharedMLP(self.feature_dim, mlp2, rngs=rngs)
-        self.head = FCStack(mlp2[-1], head, dropout_rate=dropout_rate, rngs=rngs)
+        self.head = FCStack(mlp2[-1] + self.global_dim, head, dropout_rate=dropout_rate, rngs=rngs)
         self.classifier = nnx.Linear(head[-1], num_classes, rngs=rngs)
 
     def __call__(
@@ -338,6 +343,7 @@ class PointNet(nnx.Module):
         points: jax.Array,
         mask: jax.Array,
         *,
+        global_features: jax.Array | None = None,
         dropout_key: jax.Array | None = None,
     ) -> tuple[jax.Array, jax.Array]:
         if points.ndim != 3 or points.shape[-1] != self.input_dim:
@@ -355,6 +361,10 @@ class PointNet(nnx.Module):
         feature_transform = self.feature_tnet(x, mask)  # (B, F, F)
         x = jnp.einsum("bnf,bfg->bng", x, feature_transform)
         g = self.mlp2(x, mask, pool=True)
+        if self.global_dim:
+            if global_features is None or global_features.shape != (g.shape[0], self.global_dim):
+                raise ValueError(f"global_features must be (B, {self.global_dim})")
+            g = jnp.concatenate([g, global_features.astype(jnp.float32)], axis=-1)
         logits = self.classifier(self.head(g, dropout_key))
         return logits, feature_transform
 

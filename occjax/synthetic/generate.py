@@ -38,9 +38,9 @@ from occjax.data.kitti import (
     write_velodyne,
 )
 from occjax.data.splits import write_split_file
-from occjax.data.synthetic import raycast as rc
-from occjax.data.synthetic import terrain as tr
-from occjax.data.synthetic.scene import (
+from occjax.synthetic import raycast as rc
+from occjax.synthetic import terrain as tr
+from occjax.synthetic.scene import (
     GENERATOR_VERSION,
     FrameData,
     SceneConfig,
@@ -139,7 +139,7 @@ def frame_split(seed: int, index: int, val_fraction: float) -> str:
 
 def manifest(seed: int, config: SceneConfig, num_frames: int) -> dict:
     return {
-        "generator": "occjax.data.synthetic",
+        "generator": "occjax.synthetic",
         "version": GENERATOR_VERSION,
         "seed": int(seed),
         "num_frames": int(num_frames),
@@ -339,7 +339,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import argparse
 
     parser = argparse.ArgumentParser(
-        prog="python -m occjax.data.synthetic",
+        prog="python -m occjax.synthetic",
         description="Write synthetic lidar scenes as a KITTI object dataset.",
     )
     parser.add_argument("--out", required=True, help="KITTI root to write (resumable)")

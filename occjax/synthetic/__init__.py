@@ -5,17 +5,17 @@ run unchanged. Each frame is a street with sloped, undulating ground, curbs and 
 clutter that occludes (buildings, hedges, fences, trees, poles, furniture) and objects of KITTI's
 seven classes built from primitives, ray cast analytically as a Velodyne HDL-64E sees them.
 
-    from occjax.data.synthetic import generate_dataset, SceneConfig, load_groundtruth
+    from occjax.synthetic import generate_dataset, SceneConfig, load_groundtruth
     root = generate_dataset("data/synthetic", 500, seed=0)
 
-or ``python -m occjax.data.synthetic --out data/synthetic --frames 500 --seed 0``.
+or ``python -m occjax.synthetic --out data/synthetic --frames 500 --seed 0``.
 
 Modules: :mod:`.raycast` (primitives, ray grid, casting), :mod:`.terrain` (ground height field),
 :mod:`.shapes` (class shapes and clutter), :mod:`.scene` (settings, layout, rendering, labels),
 :mod:`.generate` (files, manifest, ground truth, CLI).
 """
 
-from occjax.data.synthetic.generate import (
+from occjax.synthetic.generate import (
     GROUNDTRUTH_KEYS,
     MANIFEST_NAME,
     GroundTruth,
@@ -27,7 +27,7 @@ from occjax.data.synthetic.generate import (
     write_frame,
     write_frame_data,
 )
-from occjax.data.synthetic.scene import (
+from occjax.synthetic.scene import (
     CLUTTER_ID,
     GENERATOR_VERSION,
     GROUND_ID,
@@ -38,7 +38,7 @@ from occjax.data.synthetic.scene import (
     occlusion_level,
     render_frame,
 )
-from occjax.data.synthetic.terrain import terrain_height
+from occjax.synthetic.terrain import terrain_height
 
 __all__ = [
     "CLUTTER_ID",

@@ -19,8 +19,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from occjax.data.synthetic import raycast as rc
-from occjax.data.synthetic.raycast import CYLINDER, ELLIPSOID, POLY
+from occjax.synthetic import raycast as rc
+from occjax.synthetic.raycast import CYLINDER, ELLIPSOID, POLY
 
 
 class Part(NamedTuple):

@@ -45,9 +45,9 @@ import numpy as np
 from occjax.data.boxes import boxes_to_camera, project_velo_to_image
 from occjax.data.classes import CLASSES_7
 from occjax.data.kitti import Calib, ObjectLabel
-from occjax.data.synthetic import raycast as rc
-from occjax.data.synthetic import shapes as sh
-from occjax.data.synthetic import terrain as tr
+from occjax.synthetic import raycast as rc
+from occjax.synthetic import shapes as sh
+from occjax.synthetic import terrain as tr
 
 GENERATOR_VERSION = "3"
 

@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from occjax.data.synthetic.raycast import RayGrid
+from occjax.synthetic.raycast import RayGrid
 
 TERRAIN_SIZE = 30
 NUM_UNDULATIONS = 3

@@ -1,0 +1,13 @@
+"""KITTI 5 classes: 4D input whose o = 1 points are drawn uniformly in the box
+(as many as `occ` gives). Control: the box extent without any visibility reasoning.
+
+Run (CPU preset): `make exp CONFIG=kitti5_box_fill`
+  = `python -m occjax.train --config kitti5_box_fill --workdir experiments/kitti5_box_fill`.
+Presets: `:small` (smoke run), `:paper` (the paper's setting). All fields: configs/common.py.
+"""
+
+from configs import common
+
+
+def get_config(arg: str = ""):
+    return common.get_base(num_classes=5, input_mode="box_fill", arg=arg)

@@ -1,8 +1,0 @@
-"""``python -m occjax.data.synthetic --out DIR --frames N --seed S``."""
-
-import sys
-
-from occjax.data.synthetic.generate import main
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,205 @@
+"""The data of a run: find (or generate) it, split it by frames, preprocess it, make model inputs.
+
+:func:`prepare_datasets` is what training calls: :func:`resolve_data` (real KITTI, or the
+synthetic scenes generated once), :func:`make_splits` (frame-level train / val / test),
+``occjax.preprocess.preprocess_frames`` per split (cached) and
+``occjax.input_pipeline.model_inputs`` for ``config.input``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import ml_collections
+import numpy as np
+
+from occjax import input_pipeline, preprocess
+from occjax.data.dataset import find_kitti_root, list_frames
+from occjax.data.splits import read_split_file, split_frames
+from occjax.frame import FrameSettings
+from occjax.ground import GroundConfig
+from occjax.occlusion import OcclusionConfig
+
+SPLITS = ("train", "val", "test")
+
+
+class DataInfo(NamedTuple):
+    """Which data a run uses: source 'kitti' or 'synthetic', its root, and how it was found."""
+
+    source: str
+    root: Path
+    how: str
+
+
+def settings_key(obj: Any) -> str:
+    """16 hex digits of sha256 over a JSON-able object (sorted keys)."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def resolve_data(data_config: ml_collections.ConfigDict, *, progress: bool = True) -> DataInfo:
+    """Finds real KITTI or generates (once) the synthetic scenes, per ``config.data.source``.
+
+    'auto': KITTI if ``occjax.data.find_kitti_root(data.kitti_root)`` finds one, else synthetic;
+    'kitti': KITTI or an error saying where it was looked for; 'synthetic': always synthetic,
+    generated into ``<data.cache_dir>/synthetic/<settings key>/``.
+    """
+    source = data_config.source
+    if source not in ("auto", "kitti", "synthetic"):
+        raise ValueError(f"config.data.source must be auto, kitti or synthetic, got {source!r}")
+    if source in ("auto", "kitti"):
+        root = find_kitti_root(data_config.kitti_root or None)
+        if root is not None:
+            return DataInfo(
+                "kitti", Path(root).resolve(), "data.kitti_root / $KITTI_ROOT / data/kitti"
+            )
+        if source == "kitti":
+            raise FileNotFoundError(
+                "config.data.source='kitti' but no KITTI root found: set --set "
+                "data.kitti_root=PATH, $KITTI_ROOT, or put it at data/kitti"
+            )
+    from occjax import synthetic
+
+    syn = data_config.synthetic
+    scene = synthetic.SceneConfig.from_dict(syn.scene.to_dict())
+    key = settings_key(
+        {
+            "generator_version": synthetic.GENERATOR_VERSION,
+            "num_frames": int(syn.num_frames),
+            "seed": int(syn.seed),
+            "scene": dataclasses.asdict(scene),
+        }
+    )
+    out = Path(data_config.cache_dir) / "synthetic" / key
+    root = synthetic.generate_dataset(
+        out, int(syn.num_frames), int(syn.seed), config=scene, progress=progress
+    )
+    why = "no KITTI root found" if source == "auto" else "data.source='synthetic'"
+    return DataInfo("synthetic", Path(root).resolve(), f"generated synthetic scenes ({why})")
+
+
+def make_splits(root: Path, data_config: ml_collections.ConfigDict) -> dict[str, tuple[str, ...]]:
+    """Frame-level train / val / test splits of a KITTI root (labelled ``training`` frames).
+
+    * ``ImageSets/{train,val,test}.txt`` all present: used as they are.
+    * ``ImageSets/{train,val}.txt`` (the usual KITTI 3DOP split, and the synthetic scenes): val.txt
+      is the test split (as in papers reporting on KITTI val) and a ``data.val_fraction`` share
+      of train.txt's frames (``split_frames``, seed ``data.split_seed``) is held out for
+      validation (checkpoint selection).
+    * no split files: all frames -> test share ``data.test_fraction`` then validation share
+      ``data.val_fraction`` of the rest, both with ``split_frames``.
+    ``data.max_{train,val,test}_frames`` (0 = all) then keep the first frames of each split.
+    The splits are pairwise disjoint (a ValueError names a frame in two of them).
+    """
+    sets = Path(root) / "ImageSets"
+    seed = int(data_config.split_seed)
+    if all((sets / f"{n}.txt").is_file() for n in SPLITS):
+        splits = {n: read_split_file(sets / f"{n}.txt") for n in SPLITS}
+    elif (sets / "train.txt").is_file() and (sets / "val.txt").is_file():
+        train, val = split_frames(
+            read_split_file(sets / "train.txt"), data_config.val_fraction, seed
+        )
+        splits = {"train": train, "val": val, "test": read_split_file(sets / "val.txt")}
+    else:
+        rest, test = split_frames(list_frames(root), data_config.test_fraction, seed)
+        train, val = split_frames(rest, data_config.val_fraction, seed + 1)
+        splits = {"train": train, "val": val, "test": test}
+    for name in SPLITS:
+        cap = int(data_config[f"max_{name}_frames"])
+        if cap > 0:
+            splits[name] = tuple(splits[name][:cap])
+        if not splits[name]:
+            raise ValueError(f"split {name!r} of {root} has no frames")
+    for i, a in enumerate(SPLITS):
+        for b in SPLITS[i + 1 :]:
+            both = sorted(set(splits[a]) & set(splits[b]))
+            if both:
+                raise ValueError(
+                    f"{len(both)} frames of {root} are in both the {a} and the {b} "
+                    f"split, e.g. {both[0]}"
+                )
+    return splits
+
+
+def _dataclass_from(cls, values: dict, where: str):
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(f"config.{where} has fields {unknown} that {cls.__name__} does not have")
+    tuplify = lambda v: tuple(tuplify(x) for x in v) if isinstance(v, (list, tuple)) else v  # noqa: E731
+    return cls(**{k: tuplify(v) for k, v in values.items()})
+
+
+def frame_settings(config: ml_collections.ConfigDict) -> FrameSettings:
+    """FrameSettings from an experiment config (sections ground, occlusion, sampling)."""
+    return FrameSettings(
+        ground=_dataclass_from(GroundConfig, config.ground.to_dict(), "ground"),
+        ground_method=str(config.ground_method),
+        occlusion=_dataclass_from(OcclusionConfig, config.occlusion.to_dict(), "occlusion"),
+        num_points=int(config.sampling.num_points),
+        occluded_fraction=float(config.sampling.occluded_fraction),
+        seed=int(config.sampling.seed),
+    )
+
+
+def overflow_note(arrays: dict[str, np.ndarray], name: str) -> tuple[dict, str | None]:
+    """(record, warning or None) of the points the occlusion capacities could not hold."""
+    overflow = np.asarray(arrays["overflow"])
+    record = {"objects": int((overflow > 0).sum()), "points": int(overflow.sum())}
+    if not overflow.any():
+        return record, None
+    return record, (
+        f"warning: occlusion capacity overflow in {name}: {record['points']} "
+        f"points (measured or occluded) dropped in {record['objects']} of "
+        f"{overflow.size} objects (raise config.occlusion.max_* to keep them)"
+    )
+
+
+def prepare_datasets(
+    config: ml_collections.ConfigDict,
+    *,
+    progress: bool = True,
+    splits_to_load: tuple[str, ...] = SPLITS,
+) -> tuple[dict[str, input_pipeline.Objects], dict[str, Any]]:
+    """Finds or generates the data, splits it and preprocesses every split (cached).
+
+    Returns ({'train', 'val', 'test'} -> Objects for ``config.input``, a record of the data
+    used: source, root, how it was found, frames per split, cache folder, overflow).
+    """
+    log = print if progress else (lambda *a, **k: None)
+    info = resolve_data(config.data, progress=progress)
+    log(f"data: {info.source} at {info.root} ({info.how})")
+    splits = make_splits(info.root, config.data)
+    settings = frame_settings(config)
+    mode = input_pipeline.input_mode(config.input)
+    datasets, cache, overflow_record = {}, None, {}
+    for name in splits_to_load:
+        arrays = preprocess.preprocess_frames(
+            info.root,
+            splits[name],
+            settings,
+            cache_dir=Path(config.data.cache_dir) / "preprocessed",
+            num_classes=int(config.data.num_classes),
+            person_sitting=config.data.person_sitting,
+            progress=progress,
+            desc=f"preprocess {name}",
+        )
+        cache = preprocess.preprocess_frames.last_stats.get("folder")
+        overflow_record[name], warning = overflow_note(arrays, name)
+        if warning:
+            log(warning)
+        datasets[name] = input_pipeline.model_inputs(
+            arrays, mode, frame=config.data.frame, min_points=int(config.data.min_points)
+        )
+    record = {
+        "source": info.source,
+        "root": str(info.root),
+        "how": info.how,
+        "frames": {k: len(v) for k, v in splits.items()},
+        "preprocess_cache": cache,
+        "occlusion_overflow": overflow_record,
+    }
+    return datasets, record

@@ -1,0 +1,153 @@
+"""Checkpoints and workdirs: a SIGKILL at any instant never wedges a run, reruns keep
+config.json, a checkpoint that does not fit its config is named, one run per workdir."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from train_helpers import shapes_dataset, tiny_config  # noqa: E402
+
+from occjax import train  # noqa: E402
+from occjax.checkpoints import CheckpointMismatch, Checkpoints  # noqa: E402
+
+RUN = textwrap.dedent(
+    """
+    import json, sys
+    import jax
+    jax.config.update("jax_compilation_cache_dir", {cache!r})
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    sys.path.insert(0, {tests!r})
+    from train_helpers import shapes_dataset, tiny_config
+    from occjax import train
+    data = {{"train": shapes_dataset(96, 32, 0), "val": shapes_dataset(48, 32, 1),
+             "test": shapes_dataset(48, 32, 2)}}
+    res = train.train_and_evaluate(tiny_config(epochs={epochs}), {workdir!r}, datasets=data,
+                                   progress=False)
+    print("RESULT" + json.dumps(res["test"]))
+    """
+)
+
+
+def _script(workdir: Path, cache: Path, epochs: int) -> list[str]:
+    code = RUN.format(cache=str(cache), tests=str(Path(__file__).parent), epochs=epochs,
+                      workdir=str(workdir))
+    return [sys.executable, "-c", code]
+
+
+def _epochs_logged(workdir: Path) -> int:
+    path = workdir / "metrics.jsonl"
+    return len(path.read_text().splitlines()) if path.is_file() else 0
+
+
+def test_sigkill_anywhere_then_rerun_equals_uninterrupted(tmp_path):
+    """A real training process is SIGKILLed at many points of its epoch loop (mid-epoch, while
+    saving, between the metrics line and the checkpoint); each rerun resumes, and the final
+    results equal an uninterrupted run's."""
+    cache, epochs = tmp_path / "xla", 6
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
+    ref = subprocess.run(_script(tmp_path / "ref", cache, epochs), env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert ref.returncode == 0, ref.stderr[-3000:]
+    expected = json.loads(ref.stdout.split("RESULT", 1)[1])
+
+    workdir = tmp_path / "killed"
+    kills = 0
+    # (epochs logged before the kill, then a delay in s): spread over the loop and the saves
+    for after, delay in ((0, 0.0), (1, 0.0), (1, 0.03), (2, 0.01), (3, 0.06), (4, 0.0)):
+        proc = subprocess.Popen(_script(workdir, cache, epochs), env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        deadline = time.time() + 120
+        while _epochs_logged(workdir) <= after and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.002)
+        time.sleep(delay)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            kills += 1
+        proc.communicate(timeout=60)
+    assert kills >= 4
+    final = subprocess.run(_script(workdir, cache, epochs), env=env, capture_output=True,
+                           text=True, timeout=300)
+    assert final.returncode == 0, final.stderr[-3000:]
+    assert json.loads(final.stdout.split("RESULT", 1)[1]) == expected
+    lines = [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines()]
+    assert [x["epoch"] for x in lines] == list(range(1, epochs + 1))
+
+
+def _data():
+    return {"train": shapes_dataset(48, 16, 0), "val": shapes_dataset(16, 16, 1),
+            "test": shapes_dataset(16, 16, 2)}
+
+
+def test_rerun_keeps_config_json_and_extends_epochs(tmp_path):
+    cfg = tiny_config(epochs=2)
+    train.train_and_evaluate(cfg, tmp_path, datasets=_data(), progress=False)
+    before = (tmp_path / "config.json").read_text()
+    train.train_and_evaluate(cfg, tmp_path, datasets=_data(), progress=False)
+    assert (tmp_path / "config.json").read_text() == before
+    assert json.loads(before)["train"]["epochs"] == 2
+    longer = tiny_config(epochs=3)  # only train.epochs may change: the run is extended
+    train.train_and_evaluate(longer, tmp_path, datasets=_data(), progress=False)
+    assert json.loads((tmp_path / "config.json").read_text())["train"]["epochs"] == 3
+    assert len((tmp_path / "metrics.jsonl").read_text().splitlines()) == 3
+    # latest (3) and best are what is kept, nothing else
+    ckpt = Checkpoints(tmp_path, read_only=True)
+    steps = ckpt.manager.all_steps()
+    best = max(json.loads(x)["val_mean_class_accuracy"]
+               for x in (tmp_path / "metrics.jsonl").read_text().splitlines())
+    assert 3 in steps and ckpt.best_epoch() in steps and len(steps) <= 2
+    assert ckpt._meta(ckpt.best_epoch())["metrics"]["val_mean_class_accuracy"] == best
+    ckpt.close()
+
+
+def test_checkpoint_that_does_not_fit_the_config_is_named(tmp_path):
+    cfg = tiny_config(epochs=1)
+    train.train_and_evaluate(cfg, tmp_path, datasets=_data(), progress=False)
+    other = tiny_config(epochs=1)
+    other.input = "raw"  # 3 input channels instead of 4
+    model_def, params, stats = train.build_model(other, jax.random.key(0))
+    tx, _ = train.make_optimizer(other.train)
+    ckpt = Checkpoints(tmp_path, read_only=True)
+    with pytest.raises(CheckpointMismatch, match=r"input_tnet.*\(4, .*config \(3, "):
+        ckpt.restore(ckpt.best_epoch(), train.init_state(params, stats, tx))
+    ckpt.close()
+
+
+def test_a_second_run_on_a_locked_workdir_is_refused(tmp_path):
+    lock = train.WorkdirLock(tmp_path)
+    try:
+        with pytest.raises(RuntimeError, match="in use by another run"):
+            train.train_and_evaluate(tiny_config(epochs=1), tmp_path, datasets=_data(),
+                                     progress=False)
+    finally:
+        lock.release()
+    train.train_and_evaluate(tiny_config(epochs=1), tmp_path, datasets=_data(), progress=False)
+
+
+def test_eval_output_does_not_depend_on_dropout(tmp_path):
+    """Eval mode uses no dropout: the same parameters give the same probabilities whatever the
+    dropout rate (dropout active at evaluation would change them)."""
+    objs = shapes_dataset(16, 16, 0)
+    batch = {"points": objs.points, "mask": objs.mask, "globals": objs.globals}
+    probs = []
+    for rate in (0.0, 0.3, 0.9):
+        cfg = tiny_config()
+        cfg.model.dropout_rate = rate
+        model_def, params, stats = train.build_model(cfg, jax.random.key(0))
+        tx, _ = train.make_optimizer(cfg.train)
+        state = train.init_state(params, stats, tx)
+        probs.append(np.asarray(jax.jit(train.make_eval_step(model_def))(state, batch)))
+    np.testing.assert_array_equal(probs[0], probs[1])
+    np.testing.assert_array_equal(probs[0], probs[2])
+    assert not np.allclose(probs[0], probs[0][:1])  # not a constant output
