@@ -43,6 +43,18 @@ exp: $(STAMP)
 sweep: $(STAMP)
 	$(RUN_ENV) $(PY) -m occjax.sweep $(ARGS)
 
+# The ablation in one command: every input mode x PointNet, DGCNN x 7, 5 classes x 3 seeds
+# (experiments/ablation/<model>/kitti<n>_<input>/seed<k>), then every run tested on the real
+# KITTI frames of KITTI_EVAL (left out where that folder has no training/label_2).
+KITTI_EVAL ?= ../shared/kitti
+ABLATION_INPUTS ?= occ,raw,raw_box,box_fill,occ_self,occ_obstacle
+ABLATION_MODELS ?= pointnet,dgcnn
+.PHONY: sweep-ablation
+sweep-ablation: $(STAMP)
+	$(RUN_ENV) $(PY) -m occjax.sweep --name ablation --inputs $(ABLATION_INPUTS) \
+	  --models $(ABLATION_MODELS) \
+	  $(if $(wildcard $(KITTI_EVAL)/training/label_2),--eval-kitti $(KITTI_EVAL)) $(ARGS)
+
 bench: $(STAMP)
 	$(PY) -m occjax.bench occlusion $(ARGS)
 

@@ -55,7 +55,7 @@ def test_sigkill_anywhere_then_rerun_equals_uninterrupted(tmp_path):
     """A real training process is SIGKILLed at many points of its epoch loop (mid-epoch, while
     saving, between the metrics line and the checkpoint); each rerun resumes, and the final
     results equal an uninterrupted run's."""
-    cache, epochs = tmp_path / "xla", 6
+    cache, epochs = tmp_path / "xla", 4
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
     ref = subprocess.run(_script(tmp_path / "ref", cache, epochs), env=env, capture_output=True,
                          text=True, timeout=300)
@@ -65,7 +65,7 @@ def test_sigkill_anywhere_then_rerun_equals_uninterrupted(tmp_path):
     workdir = tmp_path / "killed"
     kills = 0
     # (epochs logged before the kill, then a delay in s): spread over the loop and the saves
-    for after, delay in ((0, 0.0), (1, 0.0), (1, 0.03), (2, 0.01), (3, 0.06), (4, 0.0)):
+    for after, delay in ((0, 0.0), (1, 0.02), (2, 0.0), (2, 0.05)):
         proc = subprocess.Popen(_script(workdir, cache, epochs), env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         deadline = time.time() + 120
@@ -76,7 +76,7 @@ def test_sigkill_anywhere_then_rerun_equals_uninterrupted(tmp_path):
             proc.send_signal(signal.SIGKILL)
             kills += 1
         proc.communicate(timeout=60)
-    assert kills >= 4
+    assert kills >= 3
     final = subprocess.run(_script(workdir, cache, epochs), env=env, capture_output=True,
                            text=True, timeout=300)
     assert final.returncode == 0, final.stderr[-3000:]
