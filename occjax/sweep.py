@@ -843,5 +843,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def cli(argv: Sequence[str] | None = None) -> int:
+    """``main`` with the errors a user can cause (bad config, missing or malformed data) printed
+    as ``error: ...`` (exit 1) instead of a traceback."""
+    try:
+        return main(argv)
+    except (OSError, ValueError) as err:  # ConfigError, KittiFormatError are ValueErrors
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())

@@ -250,3 +250,10 @@ def test_ablation_and_sim_to_real_tables(tmp_path, monkeypatch):
     summary = sweep.summarise(root, runs, kitti)
     assert summary["kitti_eval"]["missing"] == ["pointnet/kitti7_raw seed 1"]
     assert summary["kitti_eval"]["configs"]["pointnet/kitti7_raw"]["seeds"] == [0]
+
+
+def test_sweep_cli_reports_a_bad_config_without_traceback(tmp_path, capsys):
+    code = sweep.cli(["--root", str(tmp_path), "--name", "bad", "--configs", "kitti7_occ",
+                      "--seeds", "0", "--set", "train.batch_size=0"])
+    err = capsys.readouterr().err
+    assert code == 1 and err.startswith("error:") and "train.batch_size=0" in err
