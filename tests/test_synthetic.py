@@ -496,3 +496,181 @@ def test_config_overrides_from_the_command_line():
         config_with(SceneConfig(), ["no_such=1"])
     with pytest.raises(ValueError, match="not JSON"):
         config_with(SceneConfig(), ["max_object_range=far"])
+
+
+# ------------------------------------------------------------------ shapes, sizes and realism
+
+
+def _built(cls, n, seed=0):
+    from occjax.synthetic import shapes as sh
+
+    rng = np.random.default_rng(seed)
+    cfg = SceneConfig()
+    out = []
+    for _ in range(n):
+        h, w, l = sc.sample_size(rng, cfg, cls)
+        out.append(((l, w, h), sh.CLASS_BUILDERS[cls](rng, h, w, l)))
+    return out
+
+
+@pytest.mark.parametrize("cls", ["Car", "Van", "Truck", "Pedestrian", "Cyclist", "Tram"])
+def test_sampled_box_sizes_match_kitti_means(cls):
+    """Built shapes' tight boxes have KITTI's per-class mean size (l, w, h) within 5 %."""
+    from occjax.bench.realism import REFERENCE_SIZE_MEANS
+
+    built = _built(cls, 400)
+    boxes = np.array([s.hi - s.lo for _, s in built])
+    ref = np.array(REFERENCE_SIZE_MEANS["kitti"][cls])
+    np.testing.assert_allclose(boxes.mean(0), ref, rtol=0.05)
+    if cls in ("Car", "Van", "Truck", "Tram"):  # vehicles are built to the drawn size exactly
+        np.testing.assert_allclose(boxes, np.array([t for t, _ in built]), atol=1e-9)
+
+
+def test_misc_boxes_follow_their_variants():
+    """Misc boxes lie in their variant's size ranges; the mixture mean is the variants' mean.
+
+    (KITTI's Misc mean is matched by the *labelled* ones, which skew large: the realism bench.)
+    """
+    from occjax.synthetic import shapes as sh
+
+    built = _built("Misc", 600)
+    boxes = np.array([s.hi - s.lo for _, s in built])
+    for (_, s), b in zip(built, boxes, strict=True):
+        _, *ranges = sh.MISC_VARIANTS[s.subtype]
+        for v, (lo, hi) in zip(b, ranges, strict=True):  # carts and pillars a little smaller
+            assert 0.85 * lo - 1e-9 <= v <= hi + 1e-9, (s.subtype, b)
+    p = np.array([v[0] for v in sh.MISC_VARIANTS.values()])
+    mid = np.array([[np.mean(r) for r in v[1:]] for v in sh.MISC_VARIANTS.values()])
+    np.testing.assert_allclose(boxes.mean(0), p @ mid / p.sum(), rtol=0.1)
+
+
+def test_variants_follow_the_size_and_have_glass():
+    from occjax.synthetic import shapes as sh
+
+    rng = np.random.default_rng(1)
+    assert {sh.van(rng, 1.8, 1.85, 4.6).subtype for _ in range(40)} <= {"mpv", "minibus", "panel"}
+    assert "mpv" not in {sh.van(rng, 2.6, 2.0, 6.0).subtype for _ in range(40)}
+    assert {sh.truck(rng, 3.8, 2.55, 16.0).subtype for _ in range(40)} <= {"semi", "tanker"}
+    assert {sh.truck(rng, 3.0, 2.3, 6.5).subtype for _ in range(40)} <= {"box", "flatbed"}
+    # windows: vans and truck cabs have glass parts, all of them above the wheels
+    for shape, drop in (
+        (sh.van(rng, 2.2, 1.9, 5.1), sh.VAN_GLASS_DROPOUT),
+        (sh.truck(rng, 3.3, 2.5, 9.0), sh.TRUCK_GLASS_DROPOUT),
+        (sh.car(rng, 1.5, 1.6, 3.9), sh.GLASS_DROPOUT),
+    ):
+        glass = np.flatnonzero(np.isclose(shape.dropout, drop))
+        assert len(glass), shape.subtype
+        lows = [rc.bounds(int(shape.kinds[i]), shape.rows[i])[0, 2] for i in glass]
+        assert min(lows) > 0.3 * shape.hi[2]
+    misc = {sh.misc(rng, 1.9, 1.5, 3.6).subtype for _ in range(200)}
+    assert misc == set(sh.MISC_VARIANTS)
+
+
+def test_cross_street_clears_the_clutter_and_the_curbs():
+    cfg = dataclasses.replace(SceneConfig(), crossing_probability=1.0)
+    street = sc.sample_street(np.random.default_rng(5), cfg)
+    t = tr.unpack(street.terrain)
+    assert t.crossing_half_width > 0
+    gap = sc.crossing_gap(street)
+    corners = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], float) / 2
+    for p in sc.sample_clutter(np.random.default_rng(6), cfg, street):
+        b = sc.placed_box(p)
+        xy = b[:2] + (corners * b[3:5]) @ sc._rot_z(b[6])[:2, :2].T
+        s_c, _ = tr.road_coordinates(street.terrain, xy[:, 0], xy[:, 1])
+        if p.zone in ("facade", "hedge", "fence"):  # rows stop at the cross street
+            assert s_c.max() <= gap[0] + 0.05 or s_c.min() >= gap[1] - 0.05, p.zone
+        else:
+            s_p, _ = tr.road_coordinates(street.terrain, *p.position[:2])
+            assert not gap[0] < s_p < gap[1], p.zone
+    # inside the cross street the ground has no curbs and no verge; far from it nothing changed
+    level = tr.pack(
+        t._replace(crossing_half_width=0.0, curb_left=0, curb_right=0, verge_slope=0, verge_max=0)
+    )
+    none = tr.pack(t._replace(crossing_half_width=0.0))
+    rng = np.random.default_rng(7)
+    lat = rng.uniform(-30, 30, 200)
+    inside = tr.from_road(
+        street.terrain, t.crossing_s + rng.uniform(-1, 1, 200) * (t.crossing_half_width - 0.06), lat
+    )
+    np.testing.assert_allclose(
+        tr.terrain_height(street.terrain, *inside.T), tr.terrain_height(level, *inside.T), atol=1e-9
+    )
+    far = tr.from_road(street.terrain, t.crossing_s + t.crossing_half_width + 2.1, lat)
+    np.testing.assert_allclose(
+        tr.terrain_height(street.terrain, *far.T), tr.terrain_height(none, *far.T), atol=1e-9
+    )
+    # a 30-number parameter vector (made before crossings existed) reads as having none
+    assert tr.unpack(street.terrain[:30]).crossing_half_width == 0.0
+
+
+def test_crossing_vehicles_are_placed_across_the_road():
+    shares = tuple((c, 1.0 if c == "Car" else 0.0) for c, _ in SceneConfig().class_shares)
+    zones = tuple((c, (("cross", 1.0),) if c == "Car" else z) for c, z in sc.CLASS_ZONES)
+    cfg = dataclasses.replace(
+        SceneConfig(),
+        class_shares=shares,
+        class_zones=zones,
+        crossing_probability=1.0,
+        objects_in_view=(6, 6),
+        objects_out_of_view=(0, 0),
+    )
+    data = render_frame(0, 1, cfg)
+    gt = data.groundtruth
+    assert len(data.labels) >= 1
+    t = tr.unpack(gt["terrain"])
+    for b in gt["object_box"]:
+        s, _ = tr.road_coordinates(gt["terrain"], b[0], b[1])
+        assert abs(s - t.crossing_s) <= t.crossing_half_width
+        rel = (b[6] - t.heading) % np.pi  # along the cross street
+        assert abs(rel - np.pi / 2) < np.radians(12)
+
+
+def test_labelled_objects_are_visible_enough_in_the_image(root):
+    cfg = SceneConfig()
+    seen = 0
+    for i in range(NUM_FRAMES):
+        fid = f"{i:06d}"
+        gt = load_groundtruth(root, fid)
+        frame = load_frame(root, fid)
+        for k, lab in enumerate(frame.labels):
+            u0, v0, u1, v1 = lab.bbox
+            visible = (1 - gt["object_hidden_fraction"][k]) * (u1 - u0) * (v1 - v0)
+            assert visible >= cfg.min_visible_area - 2.0  # bbox written with 2 decimals
+            seen += 1
+    assert seen > 30
+
+
+def test_realism_bench_on_the_synthetic_and_real_frames(root, kitti_root, tmp_path, capsys):
+    from occjax.bench import realism
+
+    syn = realism.object_stats(root)
+    assert len(syn) > 30 and {r.cls for r in syn} <= set(sc.CLASSES_7)
+    # the synthetic objects against themselves: no shift, no tail, sizes within the box
+    rep = realism.compare(syn, syn)
+    car = rep["classes"]["Car"]
+    assert abs(car["size"]["l"]["shift"]) < 1e-9 and abs(car["tail"]) < 0.05
+    assert all(0 <= r.z10 <= r.z90 <= 1 for r in syn if np.isfinite(r.z10))
+    assert realism.percentile_in(np.array([0.0, 2.0, 5.0]), np.array([1.0, 2.0, 3.0])).tolist() == [
+        0.0,
+        0.5,
+        1.0,
+    ]
+    fit = realism.density_fit(np.array([10.0, 20.0, 40.0]), np.array([400, 100, 25]))
+    assert fit["b"] == pytest.approx(-2.0) and fit["a"] == pytest.approx(np.log10(4e4))
+    assert (
+        realism.main(
+            ["--synthetic", str(root), "--kitti", str(kitti_root), "--plot", str(tmp_path)]
+        )
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "box size" in out and "classifier fitted on synthetic" in out
+    assert sorted(p.name for p in tmp_path.glob("*.png")) == [
+        "realism_density.png",
+        "realism_distance.png",
+        "realism_shape.png",
+        "realism_sizes.png",
+    ]
+    assert realism.main(["--synthetic", str(root), "--kitti", str(kitti_root), "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["real_objects"] == 65 and set(rep["transfer"]) == {"size", "knn"}

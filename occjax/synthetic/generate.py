@@ -38,6 +38,7 @@ from occjax.data.kitti import (
     write_velodyne,
 )
 from occjax.data.splits import write_split_file
+from occjax.files import atomic_write_bytes, atomic_write_json
 from occjax.synthetic import raycast as rc
 from occjax.synthetic import terrain as tr
 from occjax.synthetic.scene import (
@@ -47,7 +48,6 @@ from occjax.synthetic.scene import (
     frame_rng,
     render_frame,
 )
-from occjax.files import atomic_write_bytes, atomic_write_json
 
 MANIFEST_NAME = "synthetic_manifest.json"
 DEFAULT_CONFIG = SceneConfig()
@@ -57,7 +57,7 @@ GROUNDTRUTH_DIR = "groundtruth"
 # 0..M-1; the first L are labelled, in label-file order: object i is line i + 1), H hidden points.
 GROUNDTRUTH_KEYS = {
     "version": "() str generator version",
-    "terrain": "(30,) float64 ground parameters; evaluate with "
+    "terrain": "(32,) float64 ground parameters (terrain.TERRAIN_SIZE); evaluate with "
     "terrain.terrain_height(terrain, x, y)",
     "point_object": "(N,) int32 object id hit by the beam, -1 ground, -2 clutter",
     "point_primitive": "(N,) int32 primitive hit (index into prim_*), -1 ground",

@@ -404,6 +404,7 @@ def cast_scene(
     params: np.ndarray,
     groups: np.ndarray,
     ground_t: np.ndarray | None = None,
+    boxes: np.ndarray | None = None,
 ) -> tuple[Hits, dict[int, ObjectCast]]:
     """Casts every ray against every primitive (and a precomputed ground range).
 
@@ -413,13 +414,16 @@ def cast_scene(
       groups: (P,) int group of each primitive (an object id >= 0, or negative for clutter).
         Each non-negative group is also cast on its own (see :class:`ObjectCast`).
       ground_t: (R, A) range of each ray's ground hit (``inf`` for none); None for no ground.
+      boxes: (P, 2, 3) the primitives' :func:`bounds` when already known.
     Returns:
       (scene hits, {group: ObjectCast}) where the scene hit is the nearest over everything.
     """
     shape = grid.dirs.shape[:2]
     t = np.full(shape, np.inf) if ground_t is None else np.array(ground_t, dtype=np.float64)
     prim = np.full(shape, -1, dtype=np.int32)
-    windows = [angular_window(grid, bounds(int(k), p)) for k, p in zip(kinds, params, strict=True)]
+    if boxes is None:
+        boxes = [bounds(int(k), p) for k, p in zip(kinds, params, strict=True)]
+    windows = [angular_window(grid, b) for b in boxes]
     alone: dict[int, ObjectCast] = {}
     for g in sorted({int(g) for g in groups if g >= 0}):
         members = np.flatnonzero(groups == g)

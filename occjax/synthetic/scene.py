@@ -3,14 +3,17 @@
 Everything about a frame follows from ``(seed, frame index, SceneConfig)`` through
 :func:`render_frame`; nothing depends on how many frames are generated together.
 
-Scene: a street (see :mod:`terrain`) whose centreline runs near the sensor's +x axis. Buildings,
-hedges, fences or open ground line both sides; lamp posts, sign posts, trees, bins, bollards and
-benches stand on the sidewalks (all of it unlabelled "clutter"). Labelled objects of the seven
-classes are placed where they occur: vehicles in lanes or parked in rows along the curbs (and in
-parking lots off open sides), trams on the centre tracks, pedestrians on sidewalks (in groups) or
-crossing, cyclists at the road edge, misc things on sidewalks and in parking lanes. Objects are
-drawn with the configured class shares in the camera's field of view (and a few more elsewhere, so
-that the 360 deg scan is full), sizes drawn around KITTI's per-class statistics, without overlap.
+Scene: a street (see :mod:`terrain`) whose centreline runs near the sensor's +x axis, in half of
+the frames with a cross street ahead. Buildings, hedges, fences or open ground line both sides
+(leaving the cross street free); lamp posts, sign posts, trees, bins, bollards and benches stand on
+the sidewalks (all of it unlabelled "clutter"). Labelled objects of the seven classes are placed
+where they occur: vehicles in lanes, parked in rows along the curbs (and in parking lots off open
+sides) and crossing at the intersection, trams on the centre tracks, beside the street or
+crossing, pedestrians on sidewalks (in groups) or crossing, cyclists at the road edge, misc things
+on sidewalks and in parking lanes. Objects are drawn with the configured class shares in the
+camera's field of view (and a few more elsewhere, so that the 360 deg scan is full), sizes drawn
+around KITTI's per-class statistics (shape variants follow the size: MPVs are low vans,
+semi-trailers long trucks), without overlap.
 
 Sensor: a Velodyne HDL-64E at the origin, 1.73 m above the ground; each ray returns its nearest
 hit (analytic ray casting), subject to range limits, a detection probability that falls with
@@ -18,9 +21,11 @@ range, darkness and grazing incidence, material dropout (glass, spokes, foliage)
 and Gaussian range noise. Reflectance is the surface albedo shaded by incidence, plus noise.
 
 Labels (KITTI's ``label_2`` format, no DontCare): like KITTI's annotators, who label what they
-can see in the image, an object is labelled when its box is at most ``max_truncation`` outside the
-image, it lies within ``label_range`` and at least ``min_visible_share`` of it is visible; in the
-rectified camera frame of a fixed KITTI calibration. ``truncated`` is the share of the box's
+can see in the image (and mark far, barely visible objects DontCare), an object is labelled when
+its box is at most ``max_truncation`` outside the image, it lies within ``label_range``, at least
+``min_visible_share`` of it is visible and its visible part covers at least ``min_visible_area``
+px of the image (visible share x area of its 2D box); in the rectified camera frame of a fixed
+KITTI calibration. ``truncated`` is the share of the box's
 volume (a 5^3 grid of points) outside the image. ``occluded`` is measured from the sensor (0.3 m
 behind the camera): a grid of ``visibility_rays`` directions (32 x 24, much finer than the lidar,
 so that it does not depend on range) spans the object's angular extent; the object is cast alone
@@ -49,7 +54,7 @@ from occjax.synthetic import raycast as rc
 from occjax.synthetic import shapes as sh
 from occjax.synthetic import terrain as tr
 
-GENERATOR_VERSION = "3"
+GENERATOR_VERSION = "4"
 
 # KITTI's calibration of drive 2011_09_26 (the common object-benchmark calibration).
 KITTI_P2 = np.array(
@@ -102,7 +107,7 @@ class SensorConfig:
     upper_block: tuple[float, float] = (2.0, -8.33)
     lower_block: tuple[float, float] = (-8.83, -24.9)
     beams_per_block: int = 32
-    azimuth_resolution: float = 0.2
+    azimuth_resolution: float = 0.18  # KITTI's scans: median step 0.179 deg within a ring
     height: float = 1.73
     min_range: float = 2.5
     max_range: float = 80.0
@@ -145,12 +150,12 @@ PAPER_CLASS_SHARES = (
 
 # Where each class is placed: (zone, weight). Zones are described in _propose().
 CLASS_ZONES = (
-    ("Car", (("lane", 0.35), ("parking", 0.5), ("lot", 0.15))),
-    ("Van", (("lane", 0.4), ("parking", 0.5), ("lot", 0.1))),
-    ("Truck", (("lane", 0.6), ("parking", 0.4))),
+    ("Car", (("lane", 0.3), ("parking", 0.45), ("lot", 0.13), ("cross", 0.12))),
+    ("Van", (("lane", 0.35), ("parking", 0.45), ("lot", 0.08), ("cross", 0.12))),
+    ("Truck", (("lane", 0.5), ("parking", 0.3), ("cross", 0.2))),
     ("Pedestrian", (("sidewalk", 0.8), ("crossing", 0.2))),
     ("Cyclist", (("bike", 0.75), ("sidewalk", 0.25))),
-    ("Tram", (("tracks", 1.0),)),
+    ("Tram", (("tracks", 0.6), ("side_tracks", 0.2), ("cross", 0.2))),
     ("Misc", (("parking", 0.35), ("sidewalk", 0.65))),
 )
 
@@ -163,35 +168,45 @@ class SceneConfig:
     between ``min_object_range`` and ``max_object_range`` ahead along the road (less for the
     classes in ``max_range_by_class``: people beyond ~40 m are a few pixels tall in KITTI's
     images), ``objects_out_of_view`` more within ``out_of_view_range`` elsewhere; classes by
-    ``class_shares``; sizes from ``size_stats`` (normal, clipped at ``size_clip_sigmas``); zones
-    by ``class_zones``; parked vehicles join a row with ``parked_row_probability``, pedestrians a
+    ``class_shares``; sizes from ``size_stats`` (normal, clipped at ``size_clip_sigmas``, the
+    dimensions correlated by ``size_correlation``: long vans are also tall); zones by
+    ``class_zones``; parked vehicles join a row with ``parked_row_probability``, pedestrians a
     group with ``pedestrian_group_probability``. Labels: ``max_truncation``, ``label_range``,
-    ``min_visible_share``, ``occlusion_thresholds``, ``visibility_rays`` (see the module
-    docstring). Street: ranges (min, max) drawn uniformly per frame. ``val_fraction``: chance of
-    each frame to go to ImageSets/val.txt.
+    ``min_visible_share``, ``min_visible_area``, ``occlusion_thresholds``, ``visibility_rays``
+    (see the module docstring). Street: ranges (min, max) drawn uniformly per frame; with
+    ``crossing_probability`` a cross street (half width ``crossing_half_width``) meets it at
+    ``crossing_s`` ahead, with vehicles and trams crossing (zone "cross"). ``val_fraction``:
+    chance of each frame to go to ImageSets/val.txt.
 
-    Difficulty (not tuned to any model): range up to 55 m, the real sensor's sparsity, parked
-    rows and clutter for occlusion, and shape variants whose sizes overlap between classes (SUVs
-    and wagons against minivans, box trucks against short trams, carts and booths against people).
+    Difficulty (not tuned to any model): range up to 70 m (85 m for trams, as far as KITTI labels
+    them), the real sensor's sparsity, parked rows and clutter for occlusion, and
+    shape variants whose sizes overlap between classes (SUVs and wagons against minivans, small
+    trucks against vans, box trucks against short trams, carts and booths against people).
     """
 
     sensor: SensorConfig = SensorConfig()
     class_shares: tuple[tuple[str, float], ...] = PAPER_CLASS_SHARES
     size_stats: tuple = KITTI_SIZE_STATS
     size_clip_sigmas: float = 2.0
+    size_correlation: tuple[tuple[str, float], ...] = (("Van", 0.5), ("Truck", 0.5))
     class_zones: tuple = CLASS_ZONES
-    objects_in_view: tuple[int, int] = (8, 18)
+    objects_in_view: tuple[int, int] = (9, 20)
     objects_out_of_view: tuple[int, int] = (4, 10)
     min_object_range: float = 4.0
-    max_object_range: float = 55.0
-    max_range_by_class: tuple[tuple[str, float], ...] = (("Pedestrian", 40.0), ("Cyclist", 45.0))
+    max_object_range: float = 70.0
+    max_range_by_class: tuple[tuple[str, float], ...] = (
+        ("Pedestrian", 40.0),
+        ("Cyclist", 45.0),
+        ("Tram", 85.0),
+    )
     out_of_view_range: float = 35.0
     parked_row_probability: float = 0.7
     pedestrian_group_probability: float = 0.4
     max_truncation: float = 0.9
     min_visible_share: float = 0.02
+    min_visible_area: float = 250.0
     visibility_rays: tuple[int, int] = (32, 24)
-    label_range: float = 70.0
+    label_range: float = 85.0
     occlusion_thresholds: tuple[float, float, float] = (0.1, 0.5, 0.9)
     # street
     road_half_width: tuple[float, float] = (4.0, 9.0)
@@ -210,6 +225,9 @@ class SceneConfig:
     tree_spacing: tuple[float, float] = (8.0, 25.0)
     lamp_spacing: tuple[float, float] = (20.0, 40.0)
     small_clutter_per_side: tuple[int, int] = (1, 8)
+    crossing_probability: float = 0.5
+    crossing_s: tuple[float, float] = (12.0, 65.0)
+    crossing_half_width: tuple[float, float] = (4.0, 8.0)
     val_fraction: float = 0.25
 
     def __post_init__(self):
@@ -228,6 +246,14 @@ class SceneConfig:
             raise ValueError(f"occlusion_thresholds must increase within (0, 1], got {t}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if not 0 <= self.crossing_probability <= 1:
+            raise ValueError(
+                f"crossing_probability must be in [0, 1], got {self.crossing_probability}"
+            )
+        if any(not 0 <= r < 1 for _, r in self.size_correlation):
+            raise ValueError(f"size_correlation must be in [0, 1), got {self.size_correlation}")
+        if self.min_visible_area < 0:
+            raise ValueError(f"min_visible_area must be >= 0, got {self.min_visible_area}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -357,6 +383,11 @@ def sample_street(rng: np.random.Generator, cfg: SceneConfig) -> Street:
         albedo_sidewalk=rng.uniform(0.25, 0.4),
         albedo_verge=rng.uniform(0.3, 0.5),
     )
+    if rng.random() < cfg.crossing_probability:
+        t = t._replace(
+            crossing_s=rng.uniform(*cfg.crossing_s),
+            crossing_half_width=rng.uniform(*cfg.crossing_half_width),
+        )
     names, probs = zip(*cfg.side_kinds, strict=True)
     probs = np.array(probs) / np.sum(probs)
     kinds = tuple(str(rng.choice(names, p=probs)) for _ in range(2))
@@ -380,10 +411,61 @@ def _sidewalk(street: Street, side: int) -> tuple[float, float]:
     return t.half_width, t.half_width + width
 
 
+def crossing_gap(street: Street, margin: float = 0.5) -> tuple[float, float] | None:
+    """(start, end) road coordinate s of the cross street grown by ``margin`` m, or None."""
+    t = tr.unpack(street.terrain)
+    if t.crossing_half_width <= 0:
+        return None
+    return (
+        t.crossing_s - t.crossing_half_width - margin,
+        t.crossing_s + t.crossing_half_width + margin,
+    )
+
+
+def _fit_before_gap(s: float, length: float, gap, min_length: float = 3.0):
+    """(length, None) of a row segment from s kept clear of the gap, or (None, s to resume at)."""
+    if gap is None or s + length <= gap[0] or s >= gap[1]:
+        return length, None
+    if gap[0] - s >= min_length:
+        return gap[0] - s, None
+    return None, gap[1]
+
+
+def _s_extent(terrain: np.ndarray, p: Placed) -> tuple[float, float]:
+    """(min, max) road coordinate s of the corners of a placed shape's footprint."""
+    b = placed_box(p)
+    corners = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], float) / 2 * b[3:5]
+    xy = b[:2] + corners @ _rot_z(b[6])[:2, :2].T
+    s, _ = tr.road_coordinates(terrain, xy[:, 0], xy[:, 1])
+    return float(s.min()), float(s.max())
+
+
+def _wall_clear_of(terrain, gap, s, length, lat, flip, zone, build) -> list[Placed]:
+    """``[wall]``: ``build(length)`` placed along s..s + length at ``lat``, trimmed at its end
+    towards the cross street until no corner lies in ``gap`` (the road bends, walls follow it);
+    ``[]`` if less than 3 m remain."""
+    for _ in range(4):
+        p = _place(terrain, build(length), s + length / 2, lat, flip, zone)
+        if gap is None:
+            return [p]
+        lo, hi = _s_extent(terrain, p)
+        if hi <= gap[0] or lo >= gap[1]:
+            return [p]
+        if s + length / 2 < (gap[0] + gap[1]) / 2:
+            length -= hi - gap[0] + 0.01
+        else:
+            cut = gap[1] - lo + 0.01
+            s, length = s + cut, length - cut
+        if length < 3.0:
+            return []
+    return []
+
+
 def sample_clutter(rng: np.random.Generator, cfg: SceneConfig, street: Street) -> list[Placed]:
     """Unlabelled background: facades, hedges, fences, trees, poles and street furniture."""
     out: list[Placed] = []
     terrain = street.terrain
+    gap = crossing_gap(street)
     for side_idx, side in enumerate((1, -1)):
         inner, outer = _sidewalk(street, side)
         kind = street.side_kinds[side_idx]
@@ -391,26 +473,32 @@ def sample_clutter(rng: np.random.Generator, cfg: SceneConfig, street: Street) -
         s = -90.0 + rng.uniform(0, 10)
         while s < 90.0:
             if kind == "buildings":
-                length = rng.uniform(8, 35)
-                shape = sh.wall(
-                    length, rng.uniform(6, 14), rng.uniform(4, 18), rng.uniform(0.1, 0.5)
-                )
+                length, resume = _fit_before_gap(s, rng.uniform(8, 35), gap)
+                if length is None:
+                    s = resume + rng.uniform(0.0, 1.0)
+                    continue
+                dims = (rng.uniform(6, 14), rng.uniform(4, 18), rng.uniform(0.1, 0.5))
                 setback = rng.uniform(0.0, 2.5) if rng.random() < 0.6 else rng.uniform(2.5, 12.0)
                 lat = side * (outer + setback)
-                out.append(_place(terrain, shape, s + length / 2, lat, flip, "facade"))
+                out += _wall_clear_of(
+                    terrain, gap, s, length, lat, flip, "facade", lambda n, d=dims: sh.wall(n, *d)
+                )
                 s += length + (rng.uniform(0.0, 1.0) if rng.random() < 0.6 else rng.uniform(3, 15))
             elif kind == "vegetation":
-                length = rng.uniform(5, 25)
-                shape = sh.wall(
+                length, resume = _fit_before_gap(s, rng.uniform(5, 25), gap)
+                if length is None:
+                    s = resume + rng.uniform(0.0, 1.0)
+                    continue
+                dims = (rng.uniform(0.6, 1.5), rng.uniform(0.8, 2.0), rng.uniform(0.3, 0.5))
+                out += _wall_clear_of(
+                    terrain,
+                    gap,
+                    s,
                     length,
-                    rng.uniform(0.6, 1.5),
-                    rng.uniform(0.8, 2.0),
-                    rng.uniform(0.3, 0.5),
-                    dropout=0.25,
-                    subtype="hedge",
-                )
-                out.append(
-                    _place(terrain, shape, s + length / 2, side * (outer + 0.1), flip, "hedge")
+                    side * (outer + 0.1),
+                    flip,
+                    "hedge",
+                    lambda n, d=dims: sh.wall(n, *d, dropout=0.25, subtype="hedge"),
                 )
                 for ts in np.arange(s, s + length, rng.uniform(4, 10)):
                     lat = side * (outer + rng.uniform(1.5, 6))
@@ -419,18 +507,21 @@ def sample_clutter(rng: np.random.Generator, cfg: SceneConfig, street: Street) -
                     )
                 s += length + rng.uniform(1, 8)
             else:
-                length = rng.uniform(10, 40)
+                length, resume = _fit_before_gap(s, rng.uniform(10, 40), gap)
+                if length is None:
+                    s = resume + rng.uniform(0.0, 1.0)
+                    continue
                 if not street.lots[side_idx] and rng.random() < 0.5:
-                    shape = sh.wall(
+                    dims = (0.05, rng.uniform(1.0, 2.0), rng.uniform(0.2, 0.5))
+                    out += _wall_clear_of(
+                        terrain,
+                        gap,
+                        s,
                         length,
-                        0.05,
-                        rng.uniform(1.0, 2.0),
-                        rng.uniform(0.2, 0.5),
-                        dropout=0.6,
-                        subtype="fence",
-                    )
-                    out.append(
-                        _place(terrain, shape, s + length / 2, side * (outer + 0.5), flip, "fence")
+                        side * (outer + 0.5),
+                        flip,
+                        "fence",
+                        lambda n, d=dims: sh.wall(n, *d, dropout=0.6, subtype="fence"),
                     )
                 s += length + rng.uniform(2, 10)
         if rng.random() < 0.6:  # street trees at the curb
@@ -475,17 +566,27 @@ def sample_clutter(rng: np.random.Generator, cfg: SceneConfig, street: Street) -
                     "furniture",
                 )
             )
+    if gap is not None:  # poles, trees and furniture keep clear of the cross street
+        pos = np.array([p.position[:2] for p in out]).reshape(-1, 2)
+        s_pos, _ = tr.road_coordinates(terrain, pos[:, 0], pos[:, 1])
+        walls = np.array([p.zone in ("facade", "hedge", "fence") for p in out], bool)
+        keep = walls | (s_pos < gap[0]) | (s_pos > gap[1])
+        out = [p for p, k in zip(out, keep, strict=True) if k]
     return out
 
 
-def _truncnorm(rng, mean, std, clip):
-    return float(mean + std * np.clip(rng.normal(), -clip, clip))
-
-
 def sample_size(rng, cfg: SceneConfig, cls: str) -> tuple[float, float, float]:
-    """(h, w, l) target size of an object of class ``cls`` (m)."""
+    """(h, w, l) target size of an object of class ``cls`` (m).
+
+    Each dimension is normal (``size_stats``, clipped at ``size_clip_sigmas``); the three share
+    the pairwise correlation of ``size_correlation`` (0 for the classes it does not name).
+    """
     stats = {row[0]: row[1:] for row in cfg.size_stats}[cls]
-    h, w, l = (_truncnorm(rng, m, s, cfg.size_clip_sigmas) for m, s in stats)
+    rho = dict(cfg.size_correlation).get(cls, 0.0)
+    common, own = rng.normal(), rng.normal(size=3)
+    z = np.sqrt(rho) * common + np.sqrt(1.0 - rho) * own
+    z = np.clip(z, -cfg.size_clip_sigmas, cfg.size_clip_sigmas)
+    h, w, l = (float(m + sd * zi) for (m, sd), zi in zip(stats, z, strict=True))
     floor = {
         "Car": (1.2, 1.4, 3.0),
         "Van": (1.6, 1.6, 3.8),
@@ -496,6 +597,9 @@ def sample_size(rng, cfg: SceneConfig, cls: str) -> tuple[float, float, float]:
         "Misc": (0.5, 0.5, 0.5),
     }[cls]
     return max(h, floor[0]), max(w, floor[1]), max(l, floor[2])
+
+
+CROSS_EXTENT = 40.0  # m: how far either side of the road vehicles on the cross street are placed
 
 
 class _Proposal(NamedTuple):
@@ -510,8 +614,10 @@ def _propose(
     """A position (road coordinates) and heading for a shape in a zone, or None if impossible.
 
     Zones: lane (driving, either direction), parking (along a curb, often in a row with others),
-    lot (parking lot off an open side), tracks (tram, near the centreline), sidewalk, crossing
-    (on the road, across it), bike (near a curb, along the road).
+    lot (parking lot off an open side), tracks (tram, near the centreline), side_tracks (tram, on
+    its own track bed beside a sidewalk), cross (on the cross
+    street, across the road; None without one), sidewalk, crossing (on the road, across it), bike
+    (near a curb, along the road).
     """
     t = tr.unpack(street.terrain)
     w_half = (shape.hi[1] - shape.lo[1]) / 2
@@ -540,6 +646,21 @@ def _propose(
         lat = side * rng.uniform(outer + 1.0 + w_half, outer + 18.0)
         yaw = rng.choice([np.pi / 2, -np.pi / 2, 0.0, np.pi]) + np.radians(rng.normal(0, 4))
         return _Proposal(s, lat, yaw)
+    if zone == "cross":
+        room = t.crossing_half_width - w_half - 0.3
+        if t.crossing_half_width <= 0 or room <= 0:
+            return None
+        s = t.crossing_s + rng.uniform(-room, room)
+        if not s_range[0] <= s <= s_range[1]:
+            return None
+        lat = rng.uniform(-CROSS_EXTENT, CROSS_EXTENT)
+        yaw = rng.choice([np.pi / 2, -np.pi / 2]) + np.radians(rng.normal(0, 3))
+        # along the cross street, which is square to the road's heading at the sensor
+        return _Proposal(s, lat, yaw - np.arctan(t.curvature * s))
+    if zone == "side_tracks":
+        _, outer = _sidewalk(street, side)
+        lat = side * (outer + w_half + rng.uniform(1.0, 4.0))
+        return _Proposal(s, lat, (0.0 if side < 0 else np.pi) + np.radians(rng.normal(0, 1)))
     if zone == "tracks":
         lat = rng.choice([-1.0, 1.0]) * rng.uniform(0.0, 2.0)
         return _Proposal(s, lat, (0.0 if lat < 0 else np.pi) + np.radians(rng.normal(0, 1)))
@@ -704,17 +825,20 @@ def ground_blocks(
 
 
 def object_visibility(
-    obj_id: int, kinds, rows, groups, intervals, terrain, cfg: SceneConfig
+    obj_id: int, kinds, rows, groups, intervals, terrain, cfg: SceneConfig, boxes=None
 ) -> tuple[int, int]:
     """Fine-ray visibility of one object from the sensor: (rays hitting it alone, rays seeing it).
 
     A ``visibility_rays`` grid of directions spans the object's angular extent, much finer than
     the lidar. "Alone" keeps the ground (a ray the ground blocks first does not count) and drops
     every other shape; "seeing" additionally needs no other primitive nearer than the object.
+    ``boxes``: (P, 2, 3) the primitives' bounds when already known.
     """
     members = np.flatnonzero(groups == obj_id)
-    lo = np.min([rc.bounds(int(kinds[i]), rows[i])[0] for i in members], axis=0)
-    hi = np.max([rc.bounds(int(kinds[i]), rows[i])[1] for i in members], axis=0)
+    if boxes is None:
+        boxes = np.array([rc.bounds(int(kinds[i]), rows[i]) for i in range(len(kinds))])
+    lo = boxes[members, 0].min(axis=0)
+    hi = boxes[members, 1].max(axis=0)
     iv = rc.angular_interval(np.stack([lo, hi]))
     n_az, n_el = cfg.visibility_rays
     dirs = rc.interval_rays(iv, n_az, n_el)
@@ -768,12 +892,13 @@ def render_placed(
 
     boxes = np.array([placed_box(p) for p in objects]).reshape(-1, 7)
     kinds, rows, albedo, dropout, groups = _flatten(objects, clutter)
-    intervals = [
-        rc.angular_interval(rc.bounds(int(k), r)) for k, r in zip(kinds, rows, strict=True)
-    ]
+    prim_boxes = np.array([rc.bounds(int(k), r) for k, r in zip(kinds, rows, strict=True)]).reshape(
+        -1, 2, 3
+    )
+    intervals = [rc.angular_interval(b) for b in prim_boxes]
     fine = np.array(
         [
-            object_visibility(i, kinds, rows, groups, intervals, terrain, cfg)
+            object_visibility(i, kinds, rows, groups, intervals, terrain, cfg, prim_boxes)
             for i in range(len(objects))
         ],
         np.int64,
@@ -786,6 +911,10 @@ def render_placed(
     dist = np.hypot(boxes[:, 0], boxes[:, 1]) if len(boxes) else np.zeros(0)
     labelled = np.array([e[1] is not None and e[0] <= cfg.max_truncation for e in extents], bool)
     labelled &= (dist <= cfg.label_range) & (1.0 - hidden_fraction >= cfg.min_visible_share)
+    area = np.array(
+        [(e[1][2] - e[1][0]) * (e[1][3] - e[1][1]) if e[1] is not None else 0.0 for e in extents]
+    )
+    labelled &= (1.0 - hidden_fraction) * area >= cfg.min_visible_area
     order = np.concatenate([np.flatnonzero(labelled), np.flatnonzero(~labelled)]).astype(int)
     objects = [objects[i] for i in order]
     boxes, labelled, fine, hidden_fraction = (
@@ -809,7 +938,7 @@ def render_placed(
     sensor = cfg.sensor
     grid = rc.make_ray_grid(sensor.elevations(), sensor.azimuth_resolution)
     ground_t = tr.cast_terrain(terrain, grid, sensor.max_range)
-    hits, alone = rc.cast_scene(grid, kinds, rows, groups, ground_t)
+    hits, alone = rc.cast_scene(grid, kinds, rows, groups, ground_t, prim_boxes)
 
     # ---- returns
     t = hits.t

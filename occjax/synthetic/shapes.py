@@ -149,7 +149,10 @@ def _paint(rng) -> float:
     )
 
 
-GLASS_ALBEDO, GLASS_DROPOUT = 0.06, 0.5
+# Glass: the HDL-64E gets few returns from vehicle windows (KITTI's cars, vans and trams show
+# hardly any points in the top 30 % of their boxes at range; `python -m occjax.bench realism`).
+GLASS_ALBEDO, GLASS_DROPOUT = 0.06, 0.85
+VAN_GLASS_DROPOUT, TRUCK_GLASS_DROPOUT, TRAM_GLASS_DROPOUT = 0.8, 0.7, 0.75
 
 
 # ---------------------------------------------------------------------------------- vehicles
@@ -206,16 +209,73 @@ def car(rng, h, w, l) -> Shape:
     return make_shape("Car", sub, parts)
 
 
+def _split_prism(profile_xz, z_cuts, hw_at, materials) -> list[Part]:
+    """A side-profile prism cut at heights ``z_cuts`` into bands, one material each.
+
+    ``profile_xz``: convex polygon (V, 2) as for :func:`prism`; ``hw_at(z)``: half width (m) at
+    height z (linear in z: tumblehome); ``materials``: (albedo, dropout) per band, bottom first.
+    """
+    pts = np.asarray(profile_xz, float)
+    zs = [pts[:, 1].min(), *z_cuts, pts[:, 1].max()]
+    parts = []
+    for (z0, z1), (alb, drop) in zip(zip(zs[:-1], zs[1:], strict=True), materials, strict=True):
+        band = _clip_polygon(pts, 1, z0, z1)
+        parts.append(prism(band, hw_at(z0), hw_at(z1), alb, drop))
+    return parts
+
+
+def _clip_polygon(pts: np.ndarray, axis: int, lo: float, hi: float) -> np.ndarray:
+    """The part of a convex polygon (V, 2) with coordinate ``axis`` in [lo, hi] (order kept)."""
+    out = np.asarray(pts, float)
+    for lim, keep_below in ((hi, True), (lo, False)):
+        res = []
+        for i in range(len(out)):
+            p, q = out[i], out[(i + 1) % len(out)]
+            p_in = p[axis] <= lim + 1e-12 if keep_below else p[axis] >= lim - 1e-12
+            q_in = q[axis] <= lim + 1e-12 if keep_below else q[axis] >= lim - 1e-12
+            if p_in:
+                res.append(p)
+            if p_in != q_in:
+                res.append(p + (lim - p[axis]) / (q[axis] - p[axis]) * (q - p))
+        out = np.array(res)
+    # drop repeated vertices (a cut through a vertex)
+    keep = [0] + [i for i in range(1, len(out)) if np.linalg.norm(out[i] - out[i - 1]) > 1e-9]
+    out = out[keep]
+    if np.linalg.norm(out[0] - out[-1]) <= 1e-9:
+        out = out[:-1]
+    return out
+
+
+# Van variants by height (m): (upper height bound, {subtype: probability}). KITTI's Van class spans
+# MPVs / people carriers (about 1.7-1.95 m), Transporter-size vans (about 1.95-2.3 m) and
+# Sprinter-size high-roof vans (2.3 m and more).
+VAN_SUBTYPES = (
+    (1.95, {"mpv": 0.6, "minibus": 0.2, "panel": 0.2}),
+    (2.3, {"mpv": 0.1, "minibus": 0.4, "panel": 0.5}),
+    (np.inf, {"minibus": 0.35, "panel": 0.65}),
+)
+
+
+def _pick(rng, table, value) -> str:
+    for bound, probs in table:
+        if value < bound:
+            names = list(probs)
+            return str(rng.choice(names, p=np.array([probs[n] for n in names])))
+    raise ValueError(value)
+
+
 def van(rng, h, w, l) -> Shape:
-    sub = str(rng.choice(["minibus", "panel", "mpv"], p=[0.35, 0.4, 0.25]))
+    """Vans: mpv (long bonnet, glazed sides), minibus (short bonnet, a window band all along),
+    panel (cargo van: glazed cab, solid sides); the variant follows the height."""
+    sub = _pick(rng, VAN_SUBTYPES, h)
     paint = _paint(rng) if sub != "panel" else rng.uniform(0.3, 0.7)
     clear = rng.uniform(0.15, 0.24)
     rw = min(rng.uniform(0.32, 0.38), 0.2 * h)
-    belt = h * rng.uniform(0.4, 0.5)
+    belt = h * (rng.uniform(0.45, 0.52) if sub == "mpv" else rng.uniform(0.4, 0.48))
     belt = max(belt, 2 * rw + 0.05)
     hood = {
         "minibus": rng.uniform(0.2, 0.6),
-        "panel": rng.uniform(0.6, 1.1),
+        "panel": rng.uniform(0.5, 1.0),
         "mpv": rng.uniform(0.7, 1.0),
     }[sub]
     shield = rng.uniform(0.5, 0.9) if sub != "minibus" else rng.uniform(0.25, 0.5)
@@ -229,15 +289,29 @@ def van(rng, h, w, l) -> Shape:
     ]
     rear_slope = 0.05 if sub != "mpv" else rng.uniform(0.1, 0.3)
     front_b = l / 2 - hood
-    upper = [
-        (-l / 2 + 0.02, belt),
-        (front_b, belt),
-        (front_b - shield, h),
-        (-l / 2 + 0.02 + rear_slope, h),
-    ]
+    x_cab = front_b - shield - rng.uniform(0.9, 1.4)  # behind the front doors
+    x_cab = max(x_cab, -l / 2 + rear_slope + 0.6)
     hw_b, hw_t = w / 2 - rng.uniform(0.0, 0.04), w / 2 - rng.uniform(0.05, 0.15)
-    glass = 0.35 if sub != "panel" else 0.15
-    parts = [prism(body, w / 2, w / 2, paint, 0.03), prism(upper, hw_b, hw_t, paint, glass)]
+
+    def hw_at(z):
+        return hw_b + (hw_t - hw_b) * (z - belt) / (h - belt)
+
+    roof = h - rng.uniform(0.08, 0.18)  # window tops
+    glass = (GLASS_ALBEDO, VAN_GLASS_DROPOUT)
+    top = (paint, 0.03)
+    cab = [(x_cab, belt), (front_b, belt), (front_b - shield, h), (x_cab, h)]
+    rear = [(-l / 2 + 0.02, belt), (x_cab, belt), (x_cab, h), (-l / 2 + 0.02 + rear_slope, h)]
+    parts = [prism(body, w / 2, w / 2, paint, 0.03)]
+    parts += _split_prism(cab, [roof], hw_at, [glass, top])
+    if sub == "panel":
+        if rng.random() < 0.7:  # windows in the rear doors: a glazed band across the back
+            x_win = -l / 2 + 0.02 + rear_slope + 0.06
+            back = _clip_polygon(rear, 0, -np.inf, x_win)
+            parts += _split_prism(back, [belt + 0.15 * (h - belt), roof], hw_at, [top, glass, top])
+            rear = _clip_polygon(rear, 0, x_win, np.inf)
+        parts.append(prism(rear, hw_b, hw_t, paint, 0.03))
+    else:
+        parts += _split_prism(rear, [roof], hw_at, [glass, top])
     tw = rng.uniform(0.2, 0.26)
     for x in (
         l / 2 - max(rng.uniform(0.8, 1.0), rw + 0.15),
@@ -248,13 +322,23 @@ def van(rng, h, w, l) -> Shape:
     return make_shape("Van", sub, parts)
 
 
+# Truck variants by length (m): rigid trucks up to about 12 m, articulated (semi-trailer) beyond.
+TRUCK_SUBTYPES = (
+    (8.5, {"box": 0.6, "flatbed": 0.4}),
+    (13.0, {"box": 0.55, "flatbed": 0.25, "tanker": 0.2}),
+    (np.inf, {"semi": 0.8, "tanker": 0.2}),
+)
+
+
 def truck(rng, h, w, l) -> Shape:
-    sub = str(rng.choice(["box", "semi", "flatbed", "tanker"], p=[0.4, 0.3, 0.15, 0.15]))
+    """Trucks: box, flatbed (with load), tanker (rigid or articulated), semi (tractor and box
+    trailer); the variant follows the length. The cab has a window band."""
+    sub = _pick(rng, TRUCK_SUBTYPES, l)
     paint = rng.uniform(0.15, 0.7)
-    cab_l = rng.uniform(1.8, 2.6)
+    cab_l = rng.uniform(1.6, 2.0) if l < 8.5 else rng.uniform(1.8, 2.6)
     cab_h = h if sub in ("flatbed", "tanker") else min(h, h * rng.uniform(0.8, 0.95))
     cab_h = max(cab_h, 2.2)
-    rw = rng.uniform(0.45, 0.53)
+    rw = rng.uniform(0.4, 0.47) if l < 8.5 else rng.uniform(0.45, 0.53)
     cab_floor = rng.uniform(0.55, 0.75)
     chassis_top = rng.uniform(1.0, 1.3)
     xf = l / 2
@@ -265,7 +349,18 @@ def truck(rng, h, w, l) -> Shape:
         (xf - rng.uniform(0.15, 0.4), cab_h),
         (xf - cab_l, cab_h),
     ]
-    parts = [prism(cab, w / 2, w / 2 - rng.uniform(0.0, 0.12), paint, 0.2)]
+    hw_c = (w / 2, w / 2 - rng.uniform(0.0, 0.12))
+
+    def hw_at(z):
+        return hw_c[0] + (hw_c[1] - hw_c[0]) * (z - cab_floor) / (cab_h - cab_floor)
+
+    win0 = cab_floor + rng.uniform(0.4, 0.5) * (cab_h - 0.35 - cab_floor)
+    parts = _split_prism(
+        cab,
+        [win0, cab_h - 0.35],
+        hw_at,
+        [(paint, 0.05), (GLASS_ALBEDO, TRUCK_GLASS_DROPOUT), (paint, 0.05)],
+    )
     gap = rng.uniform(0.2, 0.6)
     cargo_x0, cargo_x1 = -l / 2, xf - cab_l - gap
     cargo_l = cargo_x1 - cargo_x0
@@ -296,7 +391,7 @@ def truck(rng, h, w, l) -> Shape:
             ll = rng.uniform(0.8, 2.5)
             if x + ll > cargo_x1 - 0.1:
                 break
-            lh = rng.uniform(0.4, cab_h - chassis_top - 0.3)
+            lh = rng.uniform(0.4, max(cab_h - chassis_top - 0.3, 0.5))
             lw = rng.uniform(0.8, w - 0.1)
             parts.append(
                 box(
@@ -317,6 +412,7 @@ def truck(rng, h, w, l) -> Shape:
     tw_f, tw_r = 0.3, rng.uniform(0.45, 0.6)
     axles = [(xf - cab_l / 2, tw_f)]
     n_rear = int(rng.integers(1, 4)) if sub != "semi" else int(rng.integers(2, 4))
+    n_rear = min(n_rear, max(1, int((cargo_l - 1.0) / (2 * rw + 0.25))))
     for i in range(n_rear):
         axles.append((cargo_x0 + 1.0 + rw + i * (2 * rw + 0.25), tw_r))
     if sub == "semi":
@@ -344,7 +440,7 @@ def tram(rng, h, w, l) -> Shape:
         xc = (x0 + x1) / 2
         for z0, z1, alb, drop in (
             (floor, win0, paint, 0.02),
-            (win0, win1, GLASS_ALBEDO, 0.45),
+            (win0, win1, GLASS_ALBEDO, TRAM_GLASS_DROPOUT),
             (win1, roof_z, paint, 0.02),
         ):
             planes = list(rc.box_planes((xc, 0, (z0 + z1) / 2), (seg_l, w, z1 - z0)))
@@ -388,7 +484,8 @@ def tram(rng, h, w, l) -> Shape:
 
 
 def pedestrian(rng, h, w, l) -> Shape:
-    sub = str(rng.choice(["walking", "standing", "backpack"], p=[0.55, 0.25, 0.2]))
+    # short boxes are people standing (feet apart), the others walk: the box follows the target
+    sub = "standing" if l < 0.6 else str(rng.choice(["walking", "backpack"], p=[0.75, 0.25]))
     cloth = rng.uniform(0.05, 0.5)
     legs_alb = rng.uniform(0.04, 0.4)
     r_leg = rng.uniform(0.065, 0.09)
@@ -397,7 +494,7 @@ def pedestrian(rng, h, w, l) -> Shape:
     shoulder_z = h - 2 * r_head - rng.uniform(0.03, 0.07)
     sh = min(rng.uniform(0.18, 0.23), w / 2 - 0.05)
     r_arm = rng.uniform(0.04, 0.05)
-    stride = np.clip(l - 2 * r_leg, 0.12, 0.85) if sub != "standing" else rng.uniform(0.1, 0.3)
+    stride = float(np.clip(l - 2 * r_leg, 0.12, 1.1))
     lean = rng.uniform(-0.03, 0.05)
     parts = []
     foot_y = rng.uniform(0.06, 0.12)
@@ -459,7 +556,7 @@ def cyclist(rng, h, w, l) -> Shape:
     front = np.array([wb / 2, 0.0, r_w])
     seat = np.array([-wb / 2 + 0.3, 0.0, rng.uniform(0.85, 0.98)])
     head_tube = np.array([wb / 2 - 0.12, 0.0, seat[2] - 0.02])
-    bar_hw = max(w / 2 - 0.02, 0.2)
+    bar_hw = max(w / 2, 0.2)  # the handlebar spans the box width
     parts = [wheel(rear, r_w, 0.04, 0.08, 0.65), wheel(front, r_w, 0.04, 0.08, 0.65)]
     for p0, p1 in (
         (bb, seat),
@@ -513,65 +610,102 @@ def cyclist(rng, h, w, l) -> Shape:
 # ---------------------------------------------------------------------------------------- misc
 
 
+# Misc variants: (probability, l range, w range, h range) in m, drawn uniformly. KITTI's Misc is a
+# grab bag (trailers, caravans, containers, booths, columns, boards, carts); the shares and ranges
+# are set so that the mean box of the *labelled* ones matches KITTI's Misc mean (l 3.58, w 1.51,
+# h 1.91 m; occjax.bench.realism.REFERENCE_SIZE_MEANS): in the scenes small things (carts,
+# boards, booths) are labelled less often (hidden behind parked cars, small in the image).
+MISC_VARIANTS = {
+    "trailer": (0.26, (2.0, 6.5), (1.2, 2.2), (0.6, 2.2)),
+    "caravan": (0.10, (4.0, 8.0), (1.9, 2.5), (2.0, 2.7)),
+    "container": (0.10, (2.5, 7.0), (1.5, 2.5), (0.8, 2.6)),
+    "booth": (0.12, (0.9, 1.8), (0.9, 1.8), (1.9, 2.6)),
+    "pillar": (0.07, (0.8, 1.6), (0.8, 1.6), (2.2, 3.2)),
+    "board": (0.15, (0.8, 3.0), (0.05, 0.8), (1.0, 2.8)),
+    "cart": (0.20, (0.5, 1.8), (0.4, 1.0), (0.7, 1.5)),
+}
+
+
 def misc(rng, h, w, l) -> Shape:
-    """Assorted objects KITTI calls Misc. Target size is used loosely; each variant has its own."""
-    sub = str(
-        rng.choice(
-            ["trailer", "container", "booth", "pillar", "board", "cart"],
-            p=[0.4, 0.15, 0.12, 0.1, 0.13, 0.1],
-        )
-    )
+    """Assorted objects KITTI calls Misc, built to the exact box of their variant's own size draw
+    (:data:`MISC_VARIANTS`); the target size is not used."""
+    names = list(MISC_VARIANTS)
+    probs = np.array([MISC_VARIANTS[n][0] for n in names])
+    sub = str(rng.choice(names, p=probs / probs.sum()))
+    _, lr, wr, hr = MISC_VARIANTS[sub]
+    l, w, h = rng.uniform(*lr), rng.uniform(*wr), rng.uniform(*hr)
     alb = rng.uniform(0.1, 0.7)
     parts: list[Part] = []
-    if sub == "trailer":
-        bl, bw = rng.uniform(1.8, 4.5), rng.uniform(1.3, 2.1)
-        bh = rng.uniform(0.4, 1.8)
+    if sub in ("trailer", "caravan"):
         rw = rng.uniform(0.25, 0.35)
-        base = 2 * rw + 0.1
-        parts.append(box((0, 0, base + bh / 2), (bl, bw, bh), alb, 0.03))
-        bar_l = rng.uniform(0.8, 1.4)
-        parts.append(box((bl / 2 + bar_l / 2, 0, base - 0.05), (bar_l, 0.12, 0.1), 0.1, 0.1))
-        n_ax = 1 if bl < 3.2 else 2
-        for i in range(n_ax):
-            x = (i - (n_ax - 1) / 2) * (2 * rw + 0.15)
-            for side in (1, -1):
-                parts.append(wheel((x, side * (bw / 2 - 0.1), rw), rw, 0.18))
-    elif sub == "container":
-        cl, cw, ch = rng.uniform(2.5, 4.5), rng.uniform(1.5, 2.0), rng.uniform(1.0, 1.8)
-        flare = rng.uniform(0.0, 0.4)
-        profile = [(-cl / 2 + flare, 0.0), (cl / 2 - flare, 0.0), (cl / 2, ch), (-cl / 2, ch)]
-        parts.append(prism(profile, cw / 2, cw / 2, alb, 0.03))
-    elif sub == "booth":
-        bw = rng.uniform(1.0, 1.3)
-        bh = rng.uniform(2.1, 2.5)
-        parts.append(box((0, 0, bh / 2), (bw + rng.uniform(0, 0.2), bw, bh), alb, 0.03))
-    elif sub == "pillar":
-        r = rng.uniform(0.5, 0.7)
-        ph = rng.uniform(2.3, 3.2)
-        parts.append(Part(CYLINDER, rc.cylinder((0, 0, ph / 2), (0, 0, 1), r, ph / 2), alb, 0.03))
-        parts.append(
-            Part(CYLINDER, rc.cylinder((0, 0, ph + 0.1), (0, 0, 1), r + 0.1, 0.1), 0.2, 0.03)
-        )
-    elif sub == "board":
-        bl, bh = rng.uniform(1.0, 2.5), rng.uniform(0.8, 1.6)
-        post = rng.uniform(0.5, 1.2)
-        for side in (1, -1):
-            parts.append(
-                rod(
-                    (side * (bl / 2 - 0.05), 0, 0),
-                    (side * (bl / 2 - 0.05), 0, post + bh),
-                    0.04,
-                    0.3,
+        base = min(2 * rw + 0.1, 0.45 * h)
+        bar_l = min(rng.uniform(0.8, 1.4), 0.3 * l)
+        bl = l - bar_l  # body length; the drawbar makes up the rest
+        top = h - base
+        if sub == "caravan":
+            parts.append(box((-bar_l / 2, 0, base + top / 2), (bl, w, top), alb, 0.03))
+            win = (rng.uniform(0.3, 0.45) * top, rng.uniform(0.65, 0.8) * top)
+            parts.append(  # a window band across the front face
+                box(
+                    (bl / 2 - bar_l / 2 - 0.01, 0, base + sum(win) / 2),
+                    (0.02, w * 0.7, win[1] - win[0]),
+                    GLASS_ALBEDO,
+                    VAN_GLASS_DROPOUT,
                 )
             )
-        parts.append(box((0, 0, post + bh / 2), (bl, 0.06, bh), alb, 0.02))
-    else:  # cart: a hand cart / stroller
-        cl, cw = rng.uniform(0.8, 1.3), rng.uniform(0.5, 0.8)
-        parts.append(box((0, 0, 0.55), (cl, cw, 0.5), alb, 0.1))
-        parts.append(rod((-cl / 2, 0, 0.8), (-cl / 2 - 0.25, 0, 1.1), 0.03, 0.2))
-        for x in (cl / 2 - 0.15, -cl / 2 + 0.15):
+        elif top > 0.8 and rng.random() < 0.6:  # covered (tarpaulin) trailer
+            parts.append(box((-bar_l / 2, 0, base + top / 2), (bl, w, top), alb, 0.05))
+        else:  # open box with a load
+            side_h = min(rng.uniform(0.3, 0.6), top)
+            parts.append(box((-bar_l / 2, 0, base + side_h / 2), (bl, w, side_h), alb, 0.03))
+            if top - side_h > 0.1:
+                ll, lw = bl * rng.uniform(0.4, 0.9), w * rng.uniform(0.5, 0.95)
+                parts.append(
+                    box(
+                        (-bar_l / 2, 0, base + side_h + (top - side_h) / 2),
+                        (ll, lw, top - side_h),
+                        rng.uniform(0.1, 0.6),
+                        0.05,
+                    )
+                )
+        parts.append(box((l / 2 - bar_l / 2, 0, base - 0.05), (bar_l, 0.12, 0.1), 0.1, 0.1))
+        n_ax = 1 if bl < 3.2 else 2
+        for i in range(n_ax):
+            x = -bar_l / 2 + (i - (n_ax - 1) / 2) * (2 * rw + 0.15)
             for side in (1, -1):
-                parts.append(wheel((x, side * (cw / 2 - 0.05), 0.15), 0.15, 0.06))
+                parts.append(wheel((x, side * (w / 2 - 0.12), rw), rw, 0.18))
+    elif sub == "container":
+        flare = min(rng.uniform(0.0, 0.4), 0.2 * l)
+        profile = [(-l / 2 + flare, 0.0), (l / 2 - flare, 0.0), (l / 2, h), (-l / 2, h)]
+        parts.append(prism(profile, w / 2, w / 2, alb, 0.03))
+    elif sub == "booth":
+        parts.append(box((0, 0, h / 2), (l, w, h), alb, 0.03))
+    elif sub == "pillar":
+        r = min(l, w) / 2
+        parts.append(
+            Part(
+                CYLINDER,
+                rc.cylinder((0, 0, (h - 0.2) / 2), (0, 0, 1), r - 0.1, (h - 0.2) / 2),
+                alb,
+                0.03,
+            )
+        )
+        parts.append(Part(CYLINDER, rc.cylinder((0, 0, h - 0.1), (0, 0, 1), r, 0.1), 0.2, 0.03))
+    elif sub == "board":
+        bh = h * rng.uniform(0.4, 0.7)
+        foot_w = max(w, 0.06)
+        parts.append(box((0, 0, h - bh / 2), (l, 0.06, bh), alb, 0.02))
+        for side in (1, -1):
+            x = side * (l / 2 - 0.05)
+            parts.append(rod((x, 0, 0.04), (x, 0, h - bh), 0.04, 0.3))
+            parts.append(box((x, 0, 0.02), (0.1, foot_w, 0.04), 0.3))
+    else:  # cart: a hand cart / stroller
+        rw_ = min(0.15, 0.2 * h)
+        parts.append(box((0, 0, rw_ + 0.3 * h), (l * 0.8, w, 0.4 * h), alb, 0.1))
+        parts.append(rod((-l * 0.4, 0, 0.7 * h), (-l / 2 + 0.03, 0, h - 0.03), 0.03, 0.2))
+        for x in (l * 0.4 - rw_, -l * 0.4 + rw_):
+            for side in (1, -1):
+                parts.append(wheel((x, side * (w / 2 - 0.03), rw_), rw_, 0.06))
     return make_shape("Misc", sub, parts)
 
 

@@ -19,20 +19,26 @@ it). Layout (index: meaning):
   (m/m, may be negative: a drop) up to ``|verge_max|`` m.
 * 15..26: three undulations ``amp * sin(kx x + ky y + phase)`` as (amp, kx, ky, phase) each.
 * 27, 28, 29: albedo of asphalt, sidewalk, verge.
+* 30, 31 ``crossing_s``, ``crossing_half_width``: a cross street (an intersection) centred at
+  road coordinate ``s = crossing_s`` with that half width (m; 0 = none): there the curbs, the
+  sidewalks and the verge give way to asphalt at the road edge's height (the curbs end in ramps
+  of ``curb_ramp``, the verge regains its height over ``CROSSING_VERGE_RAMP`` beyond the edge).
 
 Road coordinates: ``s`` along the centreline and ``lateral`` across it (+ left), see
 :func:`road_coordinates`. The road is ``|lateral| <= W``; sidewalks run to ``W + sidewalk_*``.
+Parameter vectors of 30 numbers (made before the crossing existed) read as having none.
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
 
 from occjax.synthetic.raycast import RayGrid
 
-TERRAIN_SIZE = 30
+TERRAIN_SIZE = 32
 NUM_UNDULATIONS = 3
 
 
@@ -58,18 +64,20 @@ class Terrain(NamedTuple):
     albedo_road: float
     albedo_sidewalk: float
     albedo_verge: float
+    crossing_s: float = 0.0
+    crossing_half_width: float = 0.0
 
 
 def unpack(params: np.ndarray) -> Terrain:
     p = np.asarray(params, dtype=np.float64)
+    if p.shape == (30,):
+        p = np.concatenate([p, np.zeros(2)])
     if p.shape != (TERRAIN_SIZE,):
         raise ValueError(f"terrain params must have shape ({TERRAIN_SIZE},), got {p.shape}")
     return Terrain(
         *[float(v) for v in p[:15]],
         p[15:27].reshape(NUM_UNDULATIONS, 4),
-        float(p[27]),
-        float(p[28]),
-        float(p[29]),
+        *[float(v) for v in p[27:32]],
     )
 
 
@@ -91,7 +99,13 @@ def pack(t: Terrain) -> np.ndarray:
         t.verge_slope,
         t.verge_max,
     ]
-    tail = [t.albedo_road, t.albedo_sidewalk, t.albedo_verge]
+    tail = [
+        t.albedo_road,
+        t.albedo_sidewalk,
+        t.albedo_verge,
+        t.crossing_s,
+        t.crossing_half_width,
+    ]
     return np.concatenate([head, np.asarray(t.undulations, float).ravel(), tail])
 
 
@@ -125,33 +139,95 @@ def from_road(params: np.ndarray, s, lateral) -> np.ndarray:
     return np.stack([c * s - sn * lat_unbent, sn * s + c * lat_unbent], -1)
 
 
+def _sin(arg):
+    """sin of float64 arguments, reduced to [-pi, pi] in float64 and evaluated in float32 (about
+    20x faster than NumPy's float64 sin here; error < 1e-6)."""
+    arg = arg - 2 * np.pi * np.rint(arg * (0.5 / np.pi))
+    return np.sin(arg.astype(np.float32)).astype(np.float64)
+
+
 def _smoothstep(u):
     u = np.clip(u, 0.0, 1.0)
     return u * u * (3 - 2 * u)
 
 
+CROSSING_VERGE_RAMP = 2.0  # m: beyond the cross street's edge the verge regains its height
+
+
+def crossing_weight(t: Terrain, s, ramp: float | None = None):
+    """1 inside the cross street (road coordinate ``s``), 0 outside; smooth over ``ramp`` m
+    inside its edge (default ``curb_ramp``; a negative ramp: outside the edge)."""
+    if t.crossing_half_width <= 0:
+        return np.zeros_like(np.asarray(s, float))
+    ramp = t.curb_ramp if ramp is None else ramp
+    edge = t.crossing_half_width + max(-ramp, 0.0)
+    return _smoothstep((edge - np.abs(s - t.crossing_s)) / abs(ramp))
+
+
 def _raw_height(t: Terrain, x, y):
+    x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+    shape = x.shape
+    x, y = x.ravel(), y.ravel()
     c, sn = np.cos(t.heading), np.sin(t.heading)
     s = c * x + sn * y
     lat = -sn * x + c * y + t.offset - 0.5 * t.curvature * s * s
     z = t.gx * x + t.gy * y
     for amp, kx, ky, phase in t.undulations:
-        z = z + amp * np.sin(kx * x + ky * y + phase)
+        wave = _sin(kx * x + ky * y + phase)
+        wave *= amp
+        z += wave
     abs_lat = np.abs(lat)
-    z = z - t.camber * np.minimum(abs_lat / t.half_width, 1.0) ** 2
-    curb = np.where(lat > 0, t.curb_left, t.curb_right)
-    z = z + curb * _smoothstep((abs_lat - t.half_width) / t.curb_ramp)
-    sidewalk = np.where(lat > 0, t.sidewalk_left, t.sidewalk_right)
-    beyond = np.maximum(abs_lat - t.half_width - sidewalk, 0.0)
+    u = np.minimum(abs_lat / t.half_width, 1.0)
+    u *= u
+    u *= t.camber
+    z -= u
+    left = lat > 0
+    curb = _smoothstep((abs_lat - t.half_width) / t.curb_ramp)
+    curb *= np.where(left, t.curb_left, t.curb_right)
+    beyond = abs_lat - t.half_width - np.where(left, t.sidewalk_left, t.sidewalk_right)
     lim = abs(t.verge_max)
-    return z + np.clip(t.verge_slope * beyond, -lim, lim)
+    verge = np.clip(t.verge_slope * np.maximum(beyond, 0.0), -lim, lim)
+    if t.crossing_half_width > 0:
+        curb *= 1.0 - crossing_weight(t, s)
+        verge *= 1.0 - crossing_weight(t, s, -CROSSING_VERGE_RAMP)
+    z += curb
+    z += verge
+    return z.reshape(shape)
+
+
+def _raw_height_scalar(t: Terrain, x: float, y: float) -> float:
+    """:func:`_raw_height` at one point, in plain Python (the same operations)."""
+    c, sn = math.cos(t.heading), math.sin(t.heading)
+    s = c * x + sn * y
+    lat = -sn * x + c * y + t.offset - 0.5 * t.curvature * s * s
+    z = t.gx * x + t.gy * y
+    for amp, kx, ky, phase in t.undulations.tolist():
+        arg = kx * x + ky * y + phase
+        arg = arg - 2 * math.pi * round(arg * (0.5 / math.pi))
+        z += amp * float(np.sin(np.float32(arg)))
+    abs_lat = abs(lat)
+    u = min(abs_lat / t.half_width, 1.0)
+    z -= t.camber * (u * u)
+    left = lat > 0
+    v = min(max((abs_lat - t.half_width) / t.curb_ramp, 0.0), 1.0)
+    curb = v * v * (3 - 2 * v) * (t.curb_left if left else t.curb_right)
+    beyond = abs_lat - t.half_width - (t.sidewalk_left if left else t.sidewalk_right)
+    lim = abs(t.verge_max)
+    verge = min(max(t.verge_slope * max(beyond, 0.0), -lim), lim)
+    if t.crossing_half_width > 0:
+        curb *= 1.0 - float(crossing_weight(t, s))
+        verge *= 1.0 - float(crossing_weight(t, s, -CROSSING_VERGE_RAMP))
+    return z + curb + verge
 
 
 def terrain_height(params: np.ndarray, x, y) -> np.ndarray:
     """Ground height z (m, velodyne frame) at (x, y) (any matching shapes)."""
     t = unpack(params)
+    base = t.z0 - _raw_height_scalar(t, 0.0, 0.0)
+    if np.ndim(x) == 0 and np.ndim(y) == 0:
+        return np.float64(base + _raw_height_scalar(t, float(x), float(y)))
     x, y = np.asarray(x, float), np.asarray(y, float)
-    return (t.z0 - _raw_height(t, 0.0, 0.0)) + _raw_height(t, x, y)
+    return base + _raw_height(t, x, y)
 
 
 def terrain_normal(params: np.ndarray, x, y, eps: float = 0.01) -> np.ndarray:
@@ -172,12 +248,12 @@ def terrain_albedo(params: np.ndarray, x, y) -> np.ndarray:
         t.albedo_verge,
         a,
     )
+    a = np.where(crossing_weight(t, s) > 0.5, t.albedo_road, a)
     edge = np.abs(np.abs(lat) - (t.half_width - 0.3)) < 0.08
     centre = (np.abs(lat) < 0.08) & ((s % 9.0) < 3.0)
     a = np.where(edge | centre, 0.62, a)
-    texture = 0.03 * np.sin(1.7 * x + 0.3) * np.sin(2.3 * y + 1.1) + 0.02 * np.sin(
-        0.37 * x - 0.61 * y
-    )
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    texture = 0.03 * _sin(1.7 * x + 0.3) * _sin(2.3 * y + 1.1) + 0.02 * _sin(0.37 * x - 0.61 * y)
     return np.clip(a + texture, 0.0, 1.0)
 
 
