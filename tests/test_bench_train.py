@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import jax
 import jax.numpy as jnp
@@ -29,8 +30,79 @@ def test_parse_args_presets():
     assert (small.batch, small.points, small.input_dim, small.width) == (32, 512, 4, 0.25)
     full = bench.parse_args(["--width", "0.5", "--batch", "8"])
     assert (full.batch, full.points, full.input_dim, full.width) == (8, 512, 4, 0.5)
-    with pytest.raises(SystemExit):
-        bench.parse_args(["--steps", "0"])
+    assert (full.model, full.k) == ("pointnet", 20)
+    dg = bench.parse_args(["--model", "dgcnn", "--k", "8"])
+    assert (dg.model, dg.k) == ("dgcnn", 8)
+    for bad in (["--steps", "0"], ["--model", "pointnet++"], ["--k", "0"]):
+        with pytest.raises(SystemExit):
+            bench.parse_args(bad)
+
+
+def test_largest_matmul_and_its_peak():
+    def f(a, b, c):
+        return (a @ b).sum() + jnp.einsum("bij,bjk->bik", c, c).sum()
+
+    a, b, c = jnp.ones((64, 32)), jnp.ones((32, 48)), jnp.ones((3, 16, 16))
+    cost = bench.step_cost(jax.jit(f), a, b, c)
+    assert cost["flops"] > 0
+    spec = cost["matmul"]
+    assert (spec["lhs"], spec["rhs"], spec["flops"]) == ((64, 32), (32, 48), 2 * 64 * 48 * 32)
+    text = jax.jit(lambda c: jnp.einsum("bij,bjk->bik", c, c)).lower(c).as_text()
+    batched = bench.largest_matmul(text)
+    assert (batched["lhs_batch"], batched["flops"]) == ((0,), 2 * 3 * 16 * 16 * 16)
+    assert bench.matmul_peak_gflops(spec, seconds=0.05) > 0
+
+
+def _check_cost_fields(out):
+    assert out["flops_per_step"] > 0 and out["gflops_per_s"] > 0
+    assert out["matmul_peak_gflops_per_s"] > 0 and out["matmul_shape"]
+    assert out["gflops_per_s"] == pytest.approx(
+        out["flops_per_step"] * out["jax_steps_per_s"] / 1e9
+    )
+
+
+def test_dgcnn_smoke_json_without_torch(monkeypatch, capsys):
+    """``--model dgcnn`` needs no PyTorch (here without the PointNet reference: see below)."""
+    monkeypatch.setattr(bench, "torch_available", lambda: False)
+    argv = "--json --model dgcnn --k 4 --width 0.125 --batch 4 --points 16 --steps 1"
+    argv += " --repeats 1 --warmup 0 --input-dim 4 --no-pipeline --no-reference"
+    assert bench.main(argv.split()) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert (out["model"], out["k"], out["batch"], out["points"]) == ("dgcnn", 4, 4, 16)
+    assert out["jax_samples_per_s"] > 0 and out["jax_infer_samples_per_s"] > 0
+    assert "cost_vs_pointnet" not in out
+    assert all(np.isfinite(v) for v in out["final_loss"].values())
+    _check_cost_fields(out)
+
+
+def test_dgcnn_against_the_pointnet_reference(monkeypatch):
+    """The reference is timed in the same interleaved blocks; cost = time per sample ratio.
+    (Stub runners: the real ones are compiled by the smoke tests.)"""
+
+    class Stub:
+        num_params, last_loss, device = 10, 1.0, "cpu"
+
+        def __init__(self, seconds_per_step):
+            self.dt = seconds_per_step
+
+        def train(self, steps):
+            time.sleep(self.dt * steps)
+
+        infer = train
+
+        def cost(self):
+            return {"flops": 1e6, "matmul": None}
+
+    monkeypatch.setattr(bench, "DgcnnRunner", lambda *a: Stub(0.02))
+    monkeypatch.setattr(bench, "JaxRunner", lambda *a: Stub(0.005))
+    args = bench.parse_args("--model dgcnn --batch 2 --steps 2 --repeats 2 --no-pipeline".split())
+    out = bench.run(args)
+    assert out["cost_vs_pointnet"] == pytest.approx(
+        out["pointnet_samples_per_s"] / out["jax_samples_per_s"]
+    )
+    assert 2.0 < out["cost_vs_pointnet"] < 4.5  # 4x, give or take sleep jitter
+    assert out["gflops_per_s"] == pytest.approx(1e-3 * out["jax_steps_per_s"])
+    assert np.isnan(out["matmul_peak_gflops_per_s"]) and out["matmul_shape"] is None
 
 
 @needs_torch
@@ -70,8 +142,12 @@ def test_smoke_json(capsys):
         "preset",
         "threads",
         "pipeline_samples_per_s",
+        "gflops_per_s",
+        "matmul_peak_gflops_per_s",
     ):
         assert key in out, key
+    assert out["model"] == "pointnet"
+    _check_cost_fields(out)
     assert (out["batch"], out["points"], out["input_dim"]) == (4, 32, 3)
     assert out["jax_samples_per_s"] > 0 and out["torch_samples_per_s"] > 0
     assert out["ratio"] == pytest.approx(out["jax_samples_per_s"] / out["torch_samples_per_s"])
