@@ -22,12 +22,29 @@ Polar GP model (``fit_ground`` -> ``PolarGround``), in the spirit of Chen et al.
    gate ``gate_sigmas * predictive std`` of the GP prediction (clipped to ``[gate_min, gate_max]``
    above and ``[gate_min, gate_max_below]`` below: obstacles lie above the ground, so lower points
    are more plausibly ground); until a sector has accepted any ground the seed test
-   ``|z + sensor_height| <= seed_tolerance`` is used instead. A final Rauch-Tung-Striebel
-   smoothing pass turns this into the exact GP posterior given every accepted prototype (ground
-   beyond an occluded gap informs the gap too).
+   ``|z + sensor_height| <= seed_tolerance`` is used instead. A Rauch-Tung-Striebel smoothing pass
+   turns this into the exact GP posterior given every accepted prototype (ground beyond an
+   occluded gap informs the gap too).
+   Second pass (``second_pass``; ``ground_profile`` for one profile): the near-to-far gate only
+   knows the ground before a cell. Beyond an occluded gap it has widened, and the lowest points of
+   a cell that an object fills (a car's sill, a truck's side skirt or flat underside) lie a little
+   above the ground, within it; and ground seen under an object beyond a raised strip is rejected
+   as a step down. So every prototype is gated again against the first posterior without it (its
+   leave-one-out posterior: the ground before and beyond it, ``two_sided_gate``), below at
+   ``[gate_min_below, gate_max_below]`` and above as before, except that cells recognised as
+   objects (``obstacle_cells``: cells holding a vertical structure, ``obstacle_min_points`` points
+   more than ``obstacle_height`` above the cell's lowest point, and cells whose prototype is a step
+   up of more than ``step_height`` from the second lowest prototype of the 8 cells around them)
+   are accepted only up to ``obstacle_gate_up`` above it: as ground at an object's foot or seen
+   under it, never as its lower edge. The GP is then refitted (filter and smoother, no gate) on
+   the prototypes accepted by that gate.
 4. ``heights`` is the posterior mean at the bin centres, fused across neighbouring sectors by
    precision weighting (``fuse_sectors``, ``fuse_length``), so cells deep in an occluded gap take
-   their height from the ground seen beside them; heights are finite everywhere. ``valid`` marks
+   their height from the ground seen beside them; heights are finite everywhere. Last, the lower
+   envelope (``lower_envelope``): every lidar return lies on or above the ground, so a cell's
+   height is lowered to at most ``envelope_margin`` above its prototype (by at most
+   ``envelope_max_depth``, so a stray point far below is not followed): ground seen under a truck
+   that the 1-D profile rejected as a step down still holds the ground down there. ``valid`` marks
    cells whose prototype was accepted as ground.
 
 ``ground_height(model, xy)`` for a ``PolarGround`` is exactly this interpolation:
@@ -91,6 +108,20 @@ class GroundConfig:
       seed_tolerance: seed test ``|z + sensor_height| <= seed_tolerance`` before any ground.
       fuse_sectors, fuse_length: cross-sector precision-weighted fusion over ``|k| <= fuse_sectors``
         neighbouring sectors, weight ``exp(-0.5 (lateral distance / fuse_length)^2)``; 0 = off.
+    Second pass and objects (see the module docstring, step 3):
+      second_pass: gate every prototype again against the first posterior without it and refit.
+      gate_min_below: the second pass's gate below is clipped to ``[gate_min_below,
+        gate_max_below]`` (objects stand on the ground: a step down as large as the largest step
+        up accepted is ground, so ``gate_min_below = gate_max``).
+      obstacle_height, obstacle_min_points: a cell holding at least ``obstacle_min_points`` points
+        more than ``obstacle_height`` above its lowest point holds a vertical structure.
+      step_height: a cell whose prototype lies more than ``step_height`` above the second lowest
+        prototype of its 8 neighbouring cells is a step up from the ground around it.
+      obstacle_gate_up: the second pass accepts either kind of cell only up to this far above
+        its leave-one-out posterior; ``>= gate_max`` turns the rule off.
+      envelope_margin, envelope_max_depth: the final heights are lowered to at most
+        ``envelope_margin`` above each non-empty cell's prototype, where that lowers them by at most
+        ``envelope_max_depth`` (0 = off).
     RANSAC plane:
       plane_hypotheses: plane hypotheses drawn.
       plane_samples: points each hypothesis is scored on.
@@ -127,6 +158,14 @@ class GroundConfig:
     plane_max_range: float = 40.0
     plane_band: float = 1.0
     plane_refine_iters: int = 2
+    obstacle_height: float = 0.3
+    obstacle_min_points: int = 2
+    step_height: float = 0.2
+    obstacle_gate_up: float = 0.05
+    second_pass: bool = True
+    gate_min_below: float = 0.3
+    envelope_margin: float = 0.05
+    envelope_max_depth: float = 0.5
 
     def __post_init__(self):
         for name in ("num_sectors", "num_bins", "plane_hypotheses", "plane_samples"):
@@ -135,6 +174,10 @@ class GroundConfig:
         for name in ("bin_size", "slope_std", "slope_length", "noise_std", "height_std"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"GroundConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("obstacle_height", "step_height", "obstacle_gate_up", "gate_min_below",
+                     "envelope_margin", "envelope_max_depth"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"GroundConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.fuse_sectors < 0 or 2 * self.fuse_sectors >= self.num_sectors:
             raise ValueError(
                 f"GroundConfig.fuse_sectors={self.fuse_sectors} must be in [0, num_sectors / 2)"
@@ -333,20 +376,61 @@ def band_prototypes(points, mask, config: GroundConfig):
       (proto_r, proto_z, count): (S, B) f32 mean range and height (m; 0 where empty) and (S, B)
       int32 number of points averaged (0 = empty cell).
     """
+    return cell_statistics(points, mask, config)[:3]
+
+
+def cell_statistics(points, mask, config: GroundConfig):
+    """``band_prototypes`` and, from the same scatter, the number of each cell's points more than
+    ``config.obstacle_height`` above its lowest point.
+
+    Returns:
+      (proto_r, proto_z, count, n_high): as ``band_prototypes``, and (S, B) int32.
+    """
     S, B = config.num_sectors, config.num_bins
     # computed once: XLA:CPU would otherwise redo the binning inside each of the three scatters
     cell, r, z, ok = materialize(_cells(points, mask, config), S)
     inf = jnp.float32(jnp.inf)
     zmin = jnp.full((S * B + 1,), inf).at[cell].min(jnp.where(ok, z, inf))
-    low = ok & (z <= zmin[cell] + config.proto_band)
-    upd = jnp.stack([r, z, jnp.ones_like(r)], axis=1)
-    sums = jnp.zeros((S * B + 1, 3), jnp.float32).at[jnp.where(low, cell, S * B)].add(upd)
+    zc = zmin[cell]
+    low = (ok & (z <= zc + config.proto_band)).astype(jnp.float32)
+    high = (ok & (z > zc + config.obstacle_height)).astype(jnp.float32)
+    upd = jnp.stack([r * low, z * low, low, high], axis=1)
+    sums = jnp.zeros((S * B + 1, 4), jnp.float32).at[cell].add(upd)
     sums = sums[: S * B]
     cnt = sums[:, 2]
     safe = jnp.maximum(cnt, 1.0)
     pr = jnp.where(cnt > 0, sums[:, 0] / safe, 0.0).reshape(S, B)
     pz = jnp.where(cnt > 0, sums[:, 1] / safe, 0.0).reshape(S, B)
-    return pr, pz, cnt.astype(jnp.int32).reshape(S, B)
+    n_high = sums[:, 3].astype(jnp.int32).reshape(S, B)
+    return pr, pz, cnt.astype(jnp.int32).reshape(S, B), n_high
+
+
+def obstacle_cells(proto_z, count, n_high, config: GroundConfig):
+    """(S, B) bool: cells whose prototype is probably an object's lowest part, not the ground.
+
+    A cell is flagged when it holds a vertical structure (at least ``obstacle_min_points`` points
+    more than ``obstacle_height`` above its lowest point: an object's side rising from it) or when
+    its prototype is a step up from the cells around it (more than ``step_height`` above the
+    second lowest prototype of its 8 neighbours, sectors wrapping; the second lowest, so that one
+    stray point below the ground does not flag the cells around it).
+    """
+    has = count > 0
+    tall = n_high >= config.obstacle_min_points
+    inf = jnp.float32(jnp.inf)
+    zz = jnp.where(has, proto_z, inf)
+    padded = jnp.pad(zz, ((0, 0), (1, 1)), constant_values=inf)
+    B = zz.shape[1]
+    m1 = m2 = jnp.full_like(zz, inf)  # lowest and second lowest neighbour
+    for ds in (-1, 0, 1):
+        rolled = jnp.roll(padded, ds, axis=0)
+        for db in (-1, 0, 1):
+            if ds == 0 and db == 0:
+                continue
+            nb = rolled[:, 1 + db : 1 + db + B]
+            m2 = jnp.minimum(m2, jnp.maximum(m1, nb))
+            m1 = jnp.minimum(m1, nb)
+    step = proto_z - m2 > config.step_height
+    return has & (tall | step)
 
 
 # ----------------------------------------------------------------------------------- GP
@@ -381,31 +465,39 @@ def _predict(m, p, a, q):
     return (n0, n1), (r00, r01, r11)
 
 
-def gp_filter_smoother(loc, obs_z, obs_mask, config: GroundConfig, gate: bool = True):
-    """Exact Matern-3/2 GP regression of height over range by Kalman filtering + RTS smoothing,
-    with INSAC-style gating of the observations in the filter pass (near to far).
+class _Kalman(NamedTuple):
+    """Forward filter and RTS smoother arrays, time on the leading axis (see ``_kalman``).
 
-    Args:
-      loc: (..., T) f32 nondecreasing ranges along the last axis, m.
-      obs_z: (..., T) f32 heights, m; obs_mask: (..., T) bool locations carrying an observation.
-      gate: apply the ground gate (False = plain GP regression on every masked observation).
-    Returns:
-      (mean, var, accepted): (..., T) posterior mean (m) and latent variance (m^2) of the ground
-      height at every location given every accepted observation, and the accepted mask.
+    Heights are relative to the prior mean ``-sensor_height``. mf, mp, ms: (height, slope) means
+    filtered, predicted (before the step's observation) and smoothed; pf, pp, ps: covariances
+    (c00, c01, c11); a: transitions into each step (a00, a01, a10, a11); acc: accepted.
+    """
+
+    mf: tuple
+    pf: tuple
+    mp: tuple
+    pp: tuple
+    ms: tuple
+    ps: tuple
+    a: tuple
+    acc: jax.Array
+
+
+def _kalman(loc, yz, om, config: GroundConfig, gate: bool) -> _Kalman:
+    """Kalman filter (near to far, optionally gated) and RTS smoother over the leading axis.
+
+    loc: (T, ...) ranges; yz: (T, ...) heights minus the prior mean; om: (T, ...) observations.
     """
     nvar = config.noise_std**2
-    m_prior = -config.sensor_height
-    loc = jnp.moveaxis(jnp.asarray(loc, jnp.float32), -1, 0)
-    yz = jnp.moveaxis(jnp.asarray(obs_z, jnp.float32), -1, 0) - m_prior
-    om = jnp.moveaxis(jnp.asarray(obs_mask, bool), -1, 0)
     batch = loc.shape[1:]
     zeros = jnp.zeros(batch, jnp.float32)
     delta = jnp.concatenate([zeros[None], jnp.maximum(loc[1:] - loc[:-1], 0.0)], axis=0)
+    # all transitions at once: they depend on the locations only
+    a, q = _transition(delta, config.slope_std, config.slope_length)
 
     def fwd(carry, xs):
         m, p, known = carry
-        d, y, o = xs
-        a, q = _transition(d, config.slope_std, config.slope_length)
+        a, q, y, o = xs
         mp, pp = _predict(m, p, a, q)
         s = pp[0] + nvar
         v = y - mp[0]
@@ -422,37 +514,20 @@ def gp_filter_smoother(loc, obs_z, obs_mask, config: GroundConfig, gate: bool = 
         mf = (mp[0] + k0 * vv, mp[1] + k1 * vv)
         w = jnp.where(acc, s, 0.0)
         pf = (pp[0] - k0 * k0 * w, pp[1] - k0 * k1 * w, pp[2] - k1 * k1 * w)
-        return (mf, pf, known | acc), (mf, pf, mp, pp, a, acc)
+        return (mf, pf, known | acc), (mf, pf, mp, pp, acc)
 
     p0 = (zeros + config.height_std**2, zeros, zeros + config.slope_std**2)
     init = ((zeros, zeros), p0, jnp.zeros(batch, bool))
-    _, (mf, pf, mp, pp, a, acc) = jax.lax.scan(fwd, init, (delta, yz, om))
+    _, (mf, pf, mp, pp, acc) = jax.lax.scan(fwd, init, (a, q, yz, om))
+
+    # smoother gains G_k = Pf_k A_{k+1}^T Pp_{k+1}^-1, all at once (they need no data)
+    gain = _rts_gain(tuple(x[:-1] for x in pf), tuple(x[1:] for x in a),
+                     tuple(x[1:] for x in pp))
 
     def bwd(carry, xs):
         ms, ps = carry
-        mf_k, pf_k, mp_n, pp_n, a_n = xs
-        # G = Pf A^T Pp^{-1}
-        f00, f01, f11 = pf_k
-        a00, a01, a10, a11 = a_n
-        c00, c01 = f00 * a00 + f01 * a01, f00 * a10 + f01 * a11
-        c10, c11 = f01 * a00 + f11 * a01, f01 * a10 + f11 * a11
-        q00, q01, q11 = pp_n
-        det = q00 * q11 - q01 * q01
-        i00, i01, i11 = q11 / det, -q01 / det, q00 / det
-        g00, g01 = c00 * i00 + c01 * i01, c00 * i01 + c01 * i11
-        g10, g11 = c10 * i00 + c11 * i01, c10 * i01 + c11 * i11
-        e0, e1 = ms[0] - mp_n[0], ms[1] - mp_n[1]
-        m_new = (mf_k[0] + g00 * e0 + g01 * e1, mf_k[1] + g10 * e0 + g11 * e1)
-        d00, d01, d11 = ps[0] - q00, ps[1] - q01, ps[2] - q11
-        # G D G^T
-        h00, h01 = g00 * d00 + g01 * d01, g00 * d01 + g01 * d11
-        h10, h11 = g10 * d00 + g11 * d01, g10 * d01 + g11 * d11
-        p_new = (
-            f00 + h00 * g00 + h01 * g01,
-            f01 + h00 * g10 + h01 * g11,
-            f11 + h10 * g10 + h11 * g11,
-        )
-        return (m_new, p_new), (m_new, p_new)
+        mf_k, pf_k, mp_n, pp_n, g = xs
+        return (_rts_step(mf_k, pf_k, mp_n, pp_n, g, ms, ps),) * 2
 
     last = (tuple(x[-1] for x in mf), tuple(x[-1] for x in pf))
     xs = (
@@ -460,32 +535,172 @@ def gp_filter_smoother(loc, obs_z, obs_mask, config: GroundConfig, gate: bool = 
         tuple(x[:-1] for x in pf),
         tuple(x[1:] for x in mp),
         tuple(x[1:] for x in pp),
-        tuple(x[1:] for x in a),
+        gain,
     )
     _, (ms, ps) = jax.lax.scan(bwd, last, xs, reverse=True)
-    mean = jnp.concatenate([ms[0], last[0][0][None]], axis=0) + m_prior
-    pvar = jnp.maximum(jnp.concatenate([ps[0], last[1][0][None]], axis=0), 0.0)
+    ms = tuple(jnp.concatenate([x, y[None]], axis=0) for x, y in zip(ms, last[0], strict=True))
+    ps = tuple(jnp.concatenate([x, y[None]], axis=0) for x, y in zip(ps, last[1], strict=True))
+    return _Kalman(mf, pf, mp, pp, ms, ps, a, acc)
+
+
+def _rts_gain(pf, a, pp):
+    """G = Pf A^T Pp^-1 (2 x 2, entries g00, g01, g10, g11) from Pf, A (into the next step) and
+    that step's Pp."""
+    f00, f01, f11 = pf
+    a00, a01, a10, a11 = a
+    c00, c01 = f00 * a00 + f01 * a01, f00 * a10 + f01 * a11
+    c10, c11 = f01 * a00 + f11 * a01, f01 * a10 + f11 * a11
+    q00, q01, q11 = pp
+    det = q00 * q11 - q01 * q01
+    i00, i01, i11 = q11 / det, -q01 / det, q00 / det
+    return (c00 * i00 + c01 * i01, c00 * i01 + c01 * i11,
+            c10 * i00 + c11 * i01, c10 * i01 + c11 * i11)
+
+
+def _rts_step(mf, pf, mp_n, pp_n, g, ms_n, ps_n):
+    """One RTS step: smoothed mean and covariance from the filtered ones, the next step's
+    predicted and smoothed ones and the gain G."""
+    g00, g01, g10, g11 = g
+    e0, e1 = ms_n[0] - mp_n[0], ms_n[1] - mp_n[1]
+    m = (mf[0] + g00 * e0 + g01 * e1, mf[1] + g10 * e0 + g11 * e1)
+    d00, d01, d11 = ps_n[0] - pp_n[0], ps_n[1] - pp_n[1], ps_n[2] - pp_n[2]
+    # P = Pf + G D G^T
+    h00, h01 = g00 * d00 + g01 * d01, g00 * d01 + g01 * d11
+    h10, h11 = g10 * d00 + g11 * d01, g10 * d01 + g11 * d11
+    p = (pf[0] + h00 * g00 + h01 * g01, pf[1] + h00 * g10 + h01 * g11,
+         pf[2] + h10 * g10 + h11 * g11)
+    return m, p
+
+
+def gp_filter_smoother(loc, obs_z, obs_mask, config: GroundConfig, gate: bool = True):
+    """Exact Matern-3/2 GP regression of height over range by Kalman filtering + RTS smoothing,
+    with INSAC-style gating of the observations in the filter pass (near to far).
+
+    Args:
+      loc: (..., T) f32 nondecreasing ranges along the last axis, m.
+      obs_z: (..., T) f32 heights, m; obs_mask: (..., T) bool locations carrying an observation.
+      gate: apply the ground gate (False = plain GP regression on every masked observation).
+    Returns:
+      (mean, var, accepted): (..., T) posterior mean (m) and latent variance (m^2) of the ground
+      height at every location given every accepted observation, and the accepted mask.
+    """
+    k = _kalman(*_time_first(loc, obs_z, obs_mask, config), config, gate)
     mv = lambda x: jnp.moveaxis(x, 0, -1)
-    return mv(mean), mv(pvar), mv(acc)
+    return mv(k.ms[0] - config.sensor_height), mv(jnp.maximum(k.ps[0], 0.0)), mv(k.acc)
 
 
-def _fit_sectors(proto_r, proto_z, has, centres, config: GroundConfig):
-    """(S, B) prototypes -> heights, valid, variance (S, B) at the bin centres."""
-    c = jnp.broadcast_to(centres, proto_r.shape)
-    pr = jnp.where(has, proto_r, c)
-    first = has & (pr < c)
-    loc = jnp.stack([jnp.where(first, pr, c), jnp.where(first, c, pr)], axis=-1)
-    z = jnp.stack([jnp.where(first, proto_z, 0.0), jnp.where(first, 0.0, proto_z)], axis=-1)
-    o = jnp.stack([first, has & ~first], axis=-1)
+def _time_first(loc, obs_z, obs_mask, config: GroundConfig):
+    loc = jnp.moveaxis(jnp.asarray(loc, jnp.float32), -1, 0)
+    yz = jnp.moveaxis(jnp.asarray(obs_z, jnp.float32), -1, 0) + config.sensor_height
+    om = jnp.moveaxis(jnp.asarray(obs_mask, bool), -1, 0)
+    return loc, yz, om
+
+
+def two_sided_gate(yz, om, obstacle, k: _Kalman, config: GroundConfig):
+    """Second-pass gate: every observation against the first pass's posterior without it.
+
+    The leave-one-out posterior of an accepted observation removes its own Gaussian factor from
+    the smoothed marginal (``1/v = 1/P - 1/R``, ``m = v (mean/P - z/R)``); a rejected one is not
+    in the posterior. Gated at ``gate_sigmas`` std (including the noise) clipped to
+    ``[gate_min, gate_max]`` above (``obstacle_gate_up`` at most for obstacle cells) and
+    ``[gate_min_below, gate_max_below]`` below. Arrays time-first; -> (T, ...) bool accepted.
+    """
+    nvar = config.noise_std**2
+    p = jnp.maximum(k.ps[0], 1e-12)
+    inv = jnp.where(k.acc, jnp.maximum(1.0 / p - 1.0 / nvar, 1e-3), 1.0 / p)
+    v_loo = 1.0 / inv
+    m_loo = jnp.where(k.acc, v_loo * (k.ms[0] / p - yz / nvar), k.ms[0])
+    res = yz - m_loo
+    g = config.gate_sigmas * jnp.sqrt(v_loo + nvar)
+    g_up = jnp.clip(g, config.gate_min, config.gate_max)
+    if obstacle is not None:
+        g_up = jnp.where(obstacle, jnp.minimum(g_up, config.obstacle_gate_up), g_up)
+    g_down = jnp.clip(g, config.gate_min_below, config.gate_max_below)
+    return om & (res <= g_up) & (res >= -g_down)
+
+
+def _second_pass(loc, yz, om, ob, first: _Kalman, config: GroundConfig) -> _Kalman:
+    """The refit after the first (gated) pass ``first``, with ``config.second_pass`` (else
+    ``first`` itself). The reference posterior of the gate is the GP of the first pass's accepted
+    observations less the obstacle cells (several object cells in a row would otherwise hold
+    each other up: leaving one out does not remove its neighbours); every observation is gated
+    against it (``two_sided_gate``: its leave-one-out posterior where it is in the fit) and the
+    GP is refitted, ungated, on the accepted ones. Arrays time-first."""
+    if not config.second_pass:
+        return first
+    ref = first
+    if ob is not None:
+        ref = _kalman(loc, yz, first.acc & ~ob, config, gate=False)
+    return _kalman(loc, yz, two_sided_gate(yz, om, ob, ref, config), config, gate=False)
+
+
+def ground_profile(loc, obs_z, obs_mask, config: GroundConfig, obstacle=None):
+    """The ground fit of one profile (or a batch): the gated GP (``gp_filter_smoother``), then,
+    with ``config.second_pass``, every observation gated again against that posterior without it
+    (``two_sided_gate``: ground beyond a gap or an object counts as much as ground before it;
+    objects are gated above at ``obstacle_gate_up``) and the GP refitted on the accepted ones.
+
+    Args/returns: as ``gp_filter_smoother``, plus obstacle: (..., T) bool or None.
+    """
+    loc, yz, om = _time_first(loc, obs_z, obs_mask, config)
+    ob = None if obstacle is None else jnp.moveaxis(jnp.asarray(obstacle, bool), -1, 0)
+    k = _second_pass(loc, yz, om, ob, _kalman(loc, yz, om, config, gate=True), config)
+    mv = lambda x: jnp.moveaxis(x, 0, -1)
+    return mv(k.ms[0] - config.sensor_height), mv(jnp.maximum(k.ps[0], 0.0)), mv(k.acc)
+
+
+def _at_centres(k: _Kalman, loc, centres, config: GroundConfig):
+    """Smoothed height mean and variance at the bin centres of a (B + 1, S) chain: location 0 the
+    start, location b + 1 bin b's prototype (or its centre). Each centre lies between two
+    consecutive locations (or beyond the last one); its smoothed state is the RTS step through
+    it, the exact GP posterior there (as if it were in the chain; it carries no observation).
+    -> (S, B) mean (relative to the prior mean) and variance."""
+    n = loc.shape[0]
+    c = centres[:, None]
+    before = loc[1:] < c  # bin b's prototype lies before its centre
+    j = jnp.arange(n - 1)[:, None] + before.astype(jnp.int32)  # centre in [loc[j], loc[j + 1])
+    nxt = jnp.minimum(j + 1, n - 1)
+
+    def at(x, idx):
+        return jnp.take_along_axis(x, idx, axis=0)
+
+    d1 = jnp.maximum(c - at(loc, j), 0.0)
+    a1, q1 = _transition(d1, config.slope_std, config.slope_length)
+    mf = tuple(at(x, j) for x in k.mf)
+    pf = tuple(at(x, j) for x in k.pf)
+    # filtered (= predicted: no observation) state at the centre
+    mc, pc = _predict(mf, pf, a1, q1)
+    # the transition from the centre into the next location
+    d2 = jnp.maximum(at(loc, nxt) - c, 0.0)
+    a2, _ = _transition(d2, config.slope_std, config.slope_length)
+    pp_n = tuple(at(x, nxt) for x in k.pp)
+    g = _rts_gain(pc, a2, pp_n)
+    m, p = _rts_step(mc, pc, tuple(at(x, nxt) for x in k.mp), pp_n, g,
+                     tuple(at(x, nxt) for x in k.ms), tuple(at(x, nxt) for x in k.ps))
+    # beyond the last location (the last bin's prototype before its centre): predicted only
+    ms_j = tuple(at(x, j) for x in k.ms)
+    ps_j = tuple(at(x, j) for x in k.ps)
+    me, pe = _predict(ms_j, ps_j, a1, q1)
+    end = j == n - 1
+    return jnp.where(end, me[0], m[0]), jnp.maximum(jnp.where(end, pe[0], p[0]), 0.0)
+
+
+def _fit_sectors(proto_r, proto_z, has, centres, config: GroundConfig, obstacle=None):
+    """(S, B) prototypes (and obstacle flags) -> heights, valid, variance (S, B) at the bin
+    centres. The chain of each sector starts with the prior at the first bin's centre or
+    prototype, whichever is nearer, then holds bin b's prototype (its centre when empty)."""
     S, B = proto_r.shape
-    mean, var, acc = gp_filter_smoother(
-        loc.reshape(S, 2 * B), z.reshape(S, 2 * B), o.reshape(S, 2 * B), config
-    )
-    mean, var, acc = mean.reshape(S, B, 2), var.reshape(S, B, 2), acc.reshape(S, B, 2)
-    ci = jnp.where(first, 1, 0)[..., None]
-    hc = jnp.take_along_axis(mean, ci, axis=-1)[..., 0]
-    vc = jnp.take_along_axis(var, ci, axis=-1)[..., 0]
-    return hc, acc.any(axis=-1), vc
+    c = jnp.broadcast_to(centres, (S, B))
+    pr = jnp.where(has, proto_r, c)
+    start = jnp.minimum(pr[:, :1], c[:, :1])
+    loc = jnp.concatenate([start, pr], axis=1).T
+    yz = jnp.concatenate([jnp.zeros((S, 1)), proto_z + config.sensor_height], axis=1).T
+    no = jnp.zeros((S, 1), bool)
+    om = jnp.concatenate([no, has], axis=1).T
+    ob = None if obstacle is None else jnp.concatenate([no, obstacle], axis=1).T
+    k = _second_pass(loc, yz, om, ob, _kalman(loc, yz, om, config, gate=True), config)
+    h, v = _at_centres(k, loc, centres, config)
+    return h.T - config.sensor_height, k.acc[1:].T, v.T
 
 
 def fuse_sectors(heights, variance, centres, config: GroundConfig):
@@ -512,6 +727,15 @@ def fuse_sectors(heights, variance, centres, config: GroundConfig):
     return num / den, 1.0 / den
 
 
+def lower_envelope(heights, proto_z, count, config: GroundConfig):
+    """Heights (S, B) lowered to at most ``envelope_margin`` above each non-empty cell's prototype
+    (every lidar return lies on or above the ground), where that lowers them by at most
+    ``envelope_max_depth`` (a stray point far below the ground is not followed)."""
+    cap = proto_z + config.envelope_margin
+    lower = (count > 0) & (cap < heights) & (cap >= heights - config.envelope_max_depth)
+    return jnp.where(lower, cap, heights)
+
+
 @functools.partial(jax.jit, static_argnames=("config",))
 def fit_ground(points, mask=None, config: GroundConfig = GroundConfig()) -> PolarGround:
     """Polar block-recursive GP ground model of one scan.
@@ -525,10 +749,12 @@ def fit_ground(points, mask=None, config: GroundConfig = GroundConfig()) -> Pola
     """
     edges = jnp.asarray(config.bin_edges())
     centres = 0.5 * (edges[1:] + edges[:-1])
-    proto_r, proto_z, count = band_prototypes(points, mask, config)
+    proto_r, proto_z, count, n_high = cell_statistics(points, mask, config)
     has = count > 0
-    heights, valid, var = _fit_sectors(proto_r, proto_z, has, centres, config)
+    obstacle = obstacle_cells(proto_z, count, n_high, config)
+    heights, valid, var = _fit_sectors(proto_r, proto_z, has, centres, config, obstacle)
     heights, var = fuse_sectors(heights, var, centres, config)
+    heights = lower_envelope(heights, proto_z, count, config)
     return PolarGround(
         heights=heights.astype(jnp.float32),
         valid=valid,

@@ -63,6 +63,99 @@ def test_gate_rejects_step_and_accepts_ground():
     np.testing.assert_allclose(np.asarray(mean), -1.73, atol=1e-3)
 
 
+def test_second_pass_rejects_an_object_plateau_after_a_gap():
+    """Beyond an occluded gap the predictive std has grown and the near-to-far gate with it: a
+    plateau 0.2 m up (an object's lower edge) is accepted as ground by the first pass. The second
+    pass gates its cells, flagged as objects, against the ground before and beyond them; a flagged
+    cell on the ground (an object's foot) is still accepted."""
+    cfg = ground.GroundConfig()
+    loc = np.concatenate([np.arange(3.0, 15.0), np.arange(25.0, 40.0)]).astype(np.float32)
+    z = np.full_like(loc, -1.73)
+    plateau = (loc >= 25.0) & (loc < 30.0)
+    z[plateau] = -1.53
+    obs = np.ones_like(loc, bool)
+    _, _, acc = ground.gp_filter_smoother(loc, z, obs, cfg)
+    assert np.asarray(acc)[plateau].all()  # the failure: the plateau is taken for ground
+    flagged = plateau | (loc == 31.0)
+    mean, _, acc = ground.ground_profile(loc, z, obs, cfg, obstacle=flagged)
+    acc = np.asarray(acc)
+    assert not acc[plateau].any() and acc[~plateau].all()
+    np.testing.assert_allclose(np.asarray(mean), -1.73, atol=2e-3)
+    # without the second pass the flags change nothing
+    off = dataclasses.replace(cfg, second_pass=False)
+    _, _, acc_off = ground.ground_profile(loc, z, obs, off, obstacle=flagged)
+    np.testing.assert_array_equal(np.asarray(acc_off), np.asarray(ground.gp_filter_smoother(
+        loc, z, obs, cfg)[2]))
+
+
+def test_second_pass_takes_back_ground_below_a_raised_strip():
+    """A raised strip (0.25 m up: ground, a verge) then ground at the old level again, as under a
+    truck beside a raised verge: the near-to-far gate rejects the first cell of each step (the
+    ground before it does not know the step); gated against the ground beyond it too, every
+    cell is ground."""
+    cfg = ground.GroundConfig()
+    loc = np.arange(3.0, 45.0).astype(np.float32)
+    z = np.full_like(loc, -1.73)
+    strip = (loc >= 15.0) & (loc < 24.0)
+    z[strip] = -1.48
+    obs = np.ones_like(loc, bool)
+    _, _, acc1 = ground.gp_filter_smoother(loc, z, obs, cfg)
+    acc1 = np.asarray(acc1)
+    step_up, step_down = loc == 15.0, loc == 24.0
+    assert not acc1[step_up | step_down].any() and acc1[~(step_up | step_down)].all()
+    _, _, acc2 = ground.ground_profile(loc, z, obs, cfg)
+    assert np.asarray(acc2).all()
+
+
+def test_obstacle_cells_vertical_structure_and_steps():
+    cfg = ground.GroundConfig()
+    S, B = 8, 6
+    pz = np.full((S, B), -1.73, np.float32)
+    count = np.full((S, B), 5, np.int32)
+    n_high = np.zeros((S, B), np.int32)
+    n_high[1, 1] = cfg.obstacle_min_points  # a vertical structure rises from the cell
+    n_high[1, 3] = cfg.obstacle_min_points - 1  # one stray high point: not enough
+    pz[4, 2] = -1.73 + 0.25  # a step up from all 8 neighbours
+    pz[4, 4] = -1.73 + 0.15  # less than step_height: a curb
+    pz[0, 4] = -1.73 + 0.25  # a step up across the sector wrap (neighbours in sector S - 1)
+    pz[6, 1] = -3.0  # one stray point far below: its neighbours are not steps up
+    count[2, 5] = 0  # an empty cell is never flagged
+    n_high[2, 5] = 9
+    got = np.asarray(ground.obstacle_cells(pz, count, n_high, cfg))
+    expect = np.zeros((S, B), bool)
+    expect[1, 1] = expect[4, 2] = expect[0, 4] = True
+    np.testing.assert_array_equal(got, expect)
+    # two neighbouring cells both up: each still has 7 ground neighbours
+    pz2 = np.full((S, B), -1.73, np.float32)
+    pz2[3, 2] = pz2[3, 3] = -1.73 + 0.25
+    got = np.asarray(ground.obstacle_cells(pz2, count, np.zeros_like(n_high), cfg))
+    assert got[3, 2] and got[3, 3] and got.sum() == 2
+
+
+def test_cell_statistics_counts_high_points():
+    rng = np.random.default_rng(6)
+    pts = _random_scan(rng)
+    pr, pz, cnt, n_high = map(np.asarray, ground.cell_statistics(pts, None, SMALL))
+    pr0, pz0, cnt0 = map(np.asarray, ground.band_prototypes(pts, None, SMALL))
+    np.testing.assert_array_equal(cnt, cnt0)
+    np.testing.assert_array_equal(pz, pz0)
+    expect = np.zeros_like(n_high)
+    for (s, b), idx in _brute_cells(pts, SMALL).items():
+        zc = pts[idx, 2]
+        expect[s, b] = int((zc > zc.min() + SMALL.obstacle_height).sum())
+    np.testing.assert_array_equal(n_high, expect)
+
+
+def test_lower_envelope():
+    cfg = ground.GroundConfig()
+    h = np.array([[-1.0, -1.0, -1.0, -1.0]], np.float32)
+    pz = np.array([[-1.2, -0.9, -1.8, -1.2]], np.float32)
+    count = np.array([[3, 3, 3, 0]], np.int32)
+    got = np.asarray(ground.lower_envelope(h, pz, count, cfg))
+    # lowered to the prototype + margin; not raised; not followed 0.75 m down; empty: untouched
+    np.testing.assert_allclose(got, [[-1.2 + cfg.envelope_margin, -1.0, -1.0, -1.0]], atol=1e-6)
+
+
 def _brute_cells(points, cfg):
     S, B = cfg.num_sectors, cfg.num_bins
     cells: dict[tuple[int, int], list[int]] = {}
@@ -202,6 +295,61 @@ def test_fit_ground_recovers_sloped_ground_with_obstacles():
     assert (pred == is_ground).mean() > 0.98
 
 
+def _plateau_scene(side: bool, half_deg: float, r_end: float, dz: float = 0.25):
+    """Lidar-like rings (0.25 deg apart) over flat ground z = -1.73, |azimuth| < 30 deg, behind a
+    0.5 m hedge at 15 m (|azimuth| < 8 deg) whose shadow hides the ground to 21.5 m; beyond it,
+    over |azimuth| < half_deg and 22 m <= r < r_end, the lowest returns lie dz up on a flat
+    plateau (a truck's side skirt / flat underside, a car's sill), with (``side``) or without a
+    vertical side rising from it. -> (N, 4) points."""
+    az = np.deg2rad(np.arange(-30.0, 30.0, 0.25))
+    rings = np.concatenate([np.arange(3.0, 20.0, 0.4), np.arange(20.0, 46.0, 0.8)])
+    a, r = (x.ravel() for x in np.meshgrid(az, rings))
+    z = np.full_like(r, -1.73)
+    hedge = np.abs(a) < np.deg2rad(8.0)
+    keep = ~(hedge & (r > 15.0) & (r < 21.5))
+    extra = []
+    for zz in np.arange(-1.68, -1.23, 0.1):  # the hedge's face
+        ah = az[np.abs(az) < np.deg2rad(8.0)]
+        extra.append(np.column_stack([15.0 * np.cos(ah), 15.0 * np.sin(ah), np.full_like(ah, zz)]))
+    plat = (np.abs(a) < np.deg2rad(half_deg)) & (r >= 22.0) & (r < r_end)
+    z[plat] += dz
+    if side:
+        for zz in np.arange(-1.73 + dz + 0.2, -0.23, 0.25):
+            extra.append(np.column_stack([r[plat] * np.cos(a[plat]), r[plat] * np.sin(a[plat]),
+                                          np.full(plat.sum(), zz)]))
+    z = z + 0.01 * np.random.default_rng(7).normal(size=z.shape)
+    ground_pts = np.column_stack([r * np.cos(a), r * np.sin(a), z])[keep]
+    pts = np.concatenate([ground_pts, *extra]).astype(np.float32)
+    return np.column_stack([pts, np.zeros(len(pts), np.float32)])
+
+
+# the object rules off: no obstacle gate, no step test, no lower envelope
+RULES_OFF = dataclasses.replace(
+    ground.GroundConfig(), obstacle_gate_up=1.0, step_height=10.0, envelope_max_depth=0.0
+)
+
+
+@pytest.mark.parametrize(
+    "side, half_deg, r_end, lifted_off",
+    [
+        (True, 4.0, 30.0, 0.1),  # truck-like: 8 m of side skirt with its side above
+        # car-sill / roof-like: a narrow flat plateau (two sectors), nothing above it; a wider
+        # one with nothing above is indistinguishable from raised ground (a platform) and kept
+        (False, 1.99, 30.0, 0.04),
+    ],
+)
+def test_object_plateau_beyond_a_gap_does_not_lift_the_ground(side, half_deg, r_end, lifted_off):
+    pts = _plateau_scene(side, half_deg, r_end)
+    az = np.deg2rad(np.linspace(-0.8 * half_deg, 0.8 * half_deg, 5))
+    rr = np.arange(22.5, r_end, 1.0)
+    q = np.array([[x * np.cos(t), x * np.sin(t)] for x in rr for t in az], np.float32)
+    lift = np.asarray(ground.ground_height(ground.fit_ground(pts, None, ground.GroundConfig()), q))
+    lift_off = np.asarray(ground.ground_height(ground.fit_ground(pts, None, RULES_OFF), q))
+    lift, lift_off = lift + 1.73, lift_off + 1.73
+    assert lift_off.max() > lifted_off  # without the rules the plateau lifts the ground
+    assert np.abs(lift).max() < 0.02, lift
+
+
 def test_ransac_recovers_plane_with_outliers():
     rng = np.random.default_rng(4)
     n = 6000
@@ -276,7 +424,10 @@ def test_real_frames_ground_under_boxes(kitti_root):
     cfg = ground.GroundConfig()
     gp = _box_errors(kitti_root, lambda p, m: ground.fit_ground(p, m, cfg))
     assert len(gp) >= 40
-    assert np.abs(gp).mean() <= 0.06, f"GP MAE {np.abs(gp).mean():.4f} m"
+    # 0.0541 m (was 0.0595 before the object rules); no box off by 0.3 m (the frame-16 truck:
+    # 0.41 m before, 0.28 m now)
+    assert np.abs(gp).mean() <= 0.056, f"GP MAE {np.abs(gp).mean():.4f} m"
+    assert np.abs(gp).max() < 0.3, f"GP max error {np.abs(gp).max():.3f} m"
     key = jax.random.key(0)
     plane = _box_errors(kitti_root, lambda p, m: ground.fit_ground_plane(p, m, key, cfg))
     flat_model = ground.PlaneGround(coef=jnp.array([0.0, 0.0, -1.73]), num_inliers=jnp.int32(0))
@@ -297,7 +448,7 @@ def test_semantic_kitti_ground_f1(semantic_kitti_scan):
     prec = tp / (pred & keep).sum()
     rec = tp / (truth & keep).sum()
     f1 = 2 * prec * rec / (prec + rec)
-    assert f1 >= 0.96, f"F1 {f1:.4f} (precision {prec:.4f}, recall {rec:.4f})"
+    assert f1 >= 0.965, f"F1 {f1:.4f} (precision {prec:.4f}, recall {rec:.4f})"
 
 
 def test_fast_atan2_matches_numpy_everywhere():
