@@ -58,5 +58,11 @@ sweep-ablation: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m occjax.bench occlusion $(ARGS)
 
+# On an NVIDIA GPU: jax[cuda12] into the venv, then the train and occlusion benchmarks on it, one
+# JSON object (about 5 minutes); without a GPU it prints the reason and exits 0.
+.PHONY: gpu-check
+gpu-check: $(STAMP)
+	timeout 330 $(PY) -m occjax.bench gpu_check
+
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info

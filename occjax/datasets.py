@@ -4,6 +4,13 @@
 synthetic scenes generated once), :func:`make_splits` (frame-level train / val / test),
 ``occjax.preprocess.preprocess_frames`` per split (cached) and
 ``occjax.input_pipeline.model_inputs`` for ``config.input``.
+
+Data shards (the training order, see ``occjax.train``): the training split is cut by frames into
+S = :func:`num_data_shards` shards, shard s holding frames ``train[s::S]`` (the frames of
+``preprocess_frames(shard=(s, S))``). With several processes (``jax.distributed``) process p
+loads only its block of shards (:func:`local_shards`) and preprocesses only those training
+frames; the validation and test splits are preprocessed in parallel (each process its share
+``shard=(p, P)`` into the one shared cache folder, then every process reads them whole).
 """
 
 from __future__ import annotations
@@ -14,6 +21,7 @@ import json
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import jax
 import ml_collections
 import numpy as np
 
@@ -25,6 +33,80 @@ from occjax.ground import GroundConfig
 from occjax.occlusion import OcclusionConfig
 
 SPLITS = ("train", "val", "test")
+
+
+class TrainShards(NamedTuple):
+    """The shards of the training split that this process holds.
+
+    num_shards: S, the number of shards of the whole split (by frame, see the module docstring).
+    shards: {shard index: Objects} for this process's shards (all S of them in one process).
+    """
+
+    num_shards: int
+    shards: dict[int, input_pipeline.Objects]
+
+    @property
+    def num_objects(self) -> int:
+        """Objects of this process's shards."""
+        return sum(len(v) for v in self.shards.values())
+
+
+def num_data_shards(config: ml_collections.ConfigDict) -> int:
+    """S: ``config.data.shards`` where it is set and > 0, else the process count (1 without
+    ``jax.distributed``); S must be a multiple of the process count."""
+    data = config.get("data") if hasattr(config, "get") else None
+    shards = int((data.get("shards", 0) if data is not None else 0) or 0)
+    count = jax.process_count()
+    shards = shards if shards > 0 else count
+    if shards % count:
+        raise ValueError(
+            f"data.shards={shards} is not a multiple of the {count} processes of this run"
+        )
+    return shards
+
+
+def local_shards(num_shards: int) -> range:
+    """The shards process p of P holds: the contiguous block ``[p S/P, (p+1) S/P)`` (its rows
+    of every global batch, so that the batch can be assembled from process-local data)."""
+    count, index = jax.process_count(), jax.process_index()
+    if num_shards % count:
+        raise ValueError(f"{num_shards} data shards do not split over {count} processes")
+    k = num_shards // count
+    return range(index * k, (index + 1) * k)
+
+
+def take_objects(objects: input_pipeline.Objects, idx) -> input_pipeline.Objects:
+    """The objects at ``idx`` (an index array or a boolean mask)."""
+    return dataclasses.replace(
+        objects,
+        **{f.name: getattr(objects, f.name)[idx] for f in dataclasses.fields(objects)},
+    )
+
+
+def shard_objects(
+    objects: input_pipeline.Objects, num_shards: int, frames=None
+) -> list[input_pipeline.Objects]:
+    """``objects`` cut into ``num_shards`` shards by frame: shard s holds the objects of frames
+    ``frames[s::num_shards]`` (``frames``: the split's frame list; default: the frames of
+    ``objects`` in the order of their first object)."""
+    ids = np.asarray(objects.frame_ids)
+    if frames is None:
+        _, first = np.unique(ids, return_index=True)
+        frames = ids[np.sort(first)]
+    position = {str(f): i for i, f in enumerate(frames)}
+    try:
+        shard = np.array([position[str(f)] % num_shards for f in ids], np.int64)
+    except KeyError as err:
+        raise ValueError(f"an object of frame {err.args[0]!r}, not in the frame list") from None
+    return [take_objects(objects, shard == s) for s in range(num_shards)]
+
+
+def barrier(name: str) -> None:
+    """All processes wait here (no-op in a single process)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
 
 
 class DataInfo(NamedTuple):
@@ -40,12 +122,15 @@ def settings_key(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def resolve_data(data_config: ml_collections.ConfigDict, *, progress: bool = True) -> DataInfo:
+def resolve_data(
+    data_config: ml_collections.ConfigDict, *, progress: bool = True, generate: bool = True
+) -> DataInfo:
     """Finds real KITTI or generates (once) the synthetic scenes, per ``config.data.source``.
 
     'auto': KITTI if ``occjax.data.find_kitti_root(data.kitti_root)`` finds one, else synthetic;
     'kitti': KITTI or an error saying where it was looked for; 'synthetic': always synthetic,
-    generated into ``<data.cache_dir>/synthetic/<settings key>/``.
+    generated into ``<data.cache_dir>/synthetic/<settings key>/``. ``generate=False``: only the
+    folder of the synthetic scenes (another process generates them).
     """
     source = data_config.source
     if source not in ("auto", "kitti", "synthetic"):
@@ -74,8 +159,12 @@ def resolve_data(data_config: ml_collections.ConfigDict, *, progress: bool = Tru
         }
     )
     out = Path(data_config.cache_dir) / "synthetic" / key
-    root = synthetic.generate_dataset(
-        out, int(syn.num_frames), int(syn.seed), config=scene, progress=progress
+    root = (
+        synthetic.generate_dataset(
+            out, int(syn.num_frames), int(syn.seed), config=scene, progress=progress
+        )
+        if generate
+        else out
     )
     why = "no KITTI root found" if source == "auto" else "data.source='synthetic'"
     return DataInfo("synthetic", Path(root).resolve(), f"generated synthetic scenes ({why})")
@@ -163,37 +252,82 @@ def prepare_datasets(
     *,
     progress: bool = True,
     splits_to_load: tuple[str, ...] = SPLITS,
-) -> tuple[dict[str, input_pipeline.Objects], dict[str, Any]]:
+    num_shards: int | None = None,
+) -> tuple[dict[str, Any], dict[str, Any]]:
     """Finds or generates the data, splits it and preprocesses every split (cached).
 
     Returns ({'train', 'val', 'test'} -> Objects for ``config.input``, a record of the data
-    used: source, root, how it was found, frames per split, cache folder, overflow).
+    used: source, root, how it was found, frames per split, cache folder, overflow). With
+    ``num_shards`` S > 1 (default :func:`num_data_shards`) or several processes, 'train' is a
+    :class:`TrainShards` of this process's shards only (see the module docstring); 'val' and
+    'test' are whole on every process. Only process 0 prints; every process writes its own
+    frames into the shared preprocessing cache (atomically).
     """
-    log = print if progress else (lambda *a, **k: None)
-    info = resolve_data(config.data, progress=progress)
+    count, index = jax.process_count(), jax.process_index()
+    log = print if progress and index == 0 else (lambda *a, **k: None)
+    shards = num_data_shards(config) if num_shards is None else int(num_shards)
+    # process 0 finds or generates the data; the others wait for it
+    info = resolve_data(config.data, progress=progress) if index == 0 else None
+    barrier("occjax.datasets.resolve_data")
+    if info is None:
+        info = resolve_data(config.data, progress=False, generate=False)
     log(f"data: {info.source} at {info.root} ({info.how})")
     splits = make_splits(info.root, config.data)
     settings = frame_settings(config)
     mode = input_pipeline.input_mode(config.input)
-    datasets, cache, overflow_record = {}, None, {}
-    for name in splits_to_load:
-        arrays = preprocess.preprocess_frames(
+    cache_dir = Path(config.data.cache_dir) / "preprocessed"
+    show = progress and index == 0
+
+    def load(name: str, shard: tuple[int, int]) -> dict[str, np.ndarray]:
+        return preprocess.preprocess_frames(
             info.root,
             splits[name],
             settings,
-            cache_dir=Path(config.data.cache_dir) / "preprocessed",
+            cache_dir=cache_dir,
             num_classes=int(config.data.num_classes),
             person_sitting=config.data.person_sitting,
-            progress=progress,
-            desc=f"preprocess {name}",
+            shard=shard,
+            progress=show,
+            desc=f"preprocess {name}" + (f" shard {shard[0]}/{shard[1]}" if shard[1] > 1 else ""),
         )
-        cache = preprocess.preprocess_frames.last_stats.get("folder")
-        overflow_record[name], warning = overflow_note(arrays, name)
-        if warning:
-            log(warning)
-        datasets[name] = input_pipeline.model_inputs(
+
+    def inputs(arrays: dict[str, np.ndarray]) -> input_pipeline.Objects:
+        return input_pipeline.model_inputs(
             arrays, mode, frame=config.data.frame, min_points=int(config.data.min_points)
         )
+
+    sharded_train = shards > 1 or count > 1
+    datasets: dict[str, Any] = {}
+    loaded: dict[str, list[dict[str, np.ndarray]]] = {}
+    # 1. this process's training shards; its share of the other splits' frames (into the cache)
+    for name in splits_to_load:
+        if name == "train" and sharded_train:
+            mine = local_shards(shards)
+            for s in mine:
+                if not splits[name][s::shards]:
+                    raise ValueError(
+                        f"data shard {s} of {shards} has no frames: the train split has only "
+                        f"{len(splits[name])} frames"
+                    )
+            loaded[name] = [load(name, (s, shards)) for s in mine]
+            datasets[name] = TrainShards(
+                shards, {s: inputs(a) for s, a in zip(mine, loaded[name], strict=True)}
+            )
+        elif count > 1 and splits[name][index::count]:
+            load(name, (index, count))
+    barrier("occjax.datasets.preprocess")
+    # 2. the whole validation and test splits on every process (read from the cache)
+    for name in splits_to_load:
+        if name not in datasets:
+            loaded[name] = [load(name, (0, 1))]
+            datasets[name] = inputs(loaded[name][0])
+    cache = preprocess.preprocess_frames.last_stats.get("folder")
+    overflow_record = {}
+    for name in splits_to_load:
+        merged = {"overflow": np.concatenate([a["overflow"] for a in loaded[name]])}
+        overflow_record[name], warning = overflow_note(merged, name)
+        if warning:
+            log(warning)
     record = {
         "source": info.source,
         "root": str(info.root),
@@ -201,5 +335,7 @@ def prepare_datasets(
         "frames": {k: len(v) for k, v in splits.items()},
         "preprocess_cache": cache,
         "occlusion_overflow": overflow_record,
+        "data_shards": shards,
+        "processes": count,
     }
-    return datasets, record
+    return {name: datasets[name] for name in splits_to_load}, record

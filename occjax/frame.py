@@ -6,7 +6,8 @@ benchmark all go through these two functions, with the same capacity policy:
 * :func:`occlude_frame`: pad the scan and the boxes, fit the ground (``occjax.ground``) and run
   the three occlusion stages (``occjax.occlusion``: ``candidate_rays`` -> ``ray_pool`` ->
   ``occluded_points``) with capacities read off the frame between the stages and rounded up to
-  a fixed ladder (:func:`ladder_size`), so a whole dataset compiles a handful of programs;
+  short fixed ladders (see "Capacity policy" below), so a whole dataset compiles a handful of
+  programs;
 * :func:`process_frame`: ``occlude_frame`` of a loaded ``Frame`` and, per object, one fixed
   sample of ``num_points`` points for every input mode (:data:`SAMPLE_MODES`); these arrays are
   what the preprocessing cache stores and training reads.
@@ -23,6 +24,28 @@ Sample modes (the network's input is chosen later by ``config.input``, see
 PRNG: the frame key is ``fold_in(key(seed), frame number)``, split into (ground key, objects
 key); object i samples with ``fold_in(objects key, i)`` (``box_fill`` draws its in-box points
 with ``fold_in(that, 1)``), so an object's sample does not depend on the other boxes.
+
+Capacity policy (every compiled shape of a run comes from these few numbers; the counts and
+points are always those of ``occjax.occlude_scan`` with the bounds ``settings.occlusion``):
+
+* the scan is padded to a multiple of :data:`SCAN_BUCKET` points (KITTI and the synthetic
+  scenes: 131072), the boxes to :data:`MIN_BOXES` (16) rows, or the next power of two beyond;
+* the scan-level pool of candidate rays (``ray_pool``) gets the smallest rung of
+  :data:`POOL_LADDER` holding the frame's candidates (at most the bound ``max_pool_rays``);
+* the object stage (``occluded_points``, then the samples) runs per *chunk* of boxes with equal
+  capacities: each box gets the smallest rung of :data:`OBJECT_LADDER` holding its own need
+  (occluded points after the per-ray cap, and 4 x its rays: ``max_rays_per_object`` is a quarter
+  of the rung), within the bounds; boxes of one rung go through in chunks of the rung's
+  :data:`CHUNK_BOXES` rows. So a pedestrian next to a truck does not pay the truck's
+  capacity, and the programs of the object stage do not depend on the frame's box count. A box
+  whose need exceeds a bound gets exactly the bounds (what overflows is what ``occlude_scan``
+  drops, counted in ``n_overflow``).
+
+A run therefore compiles one ground program, one candidate program, a program of ``ray_pool`` per
+pool rung and of ``occluded_points`` per (pool rung, object rung) pair that occurs, and one
+sampling program per object rung (``python -m occjax.bench preprocess`` counts them). The stage
+configs are cut to the fields each stage reads, so settings that differ only in another stage's
+bounds share the compiled programs.
 """
 
 from __future__ import annotations
@@ -53,12 +76,16 @@ from occjax.sampling import sample_masked
 
 SAMPLE_MODES = ("raw", "occ", "occ_self", "occ_obstacle", "box_fill")
 
-# Capacity policy. A new compiled shape costs ~1-3 s against ~10-50 ms of work per frame, so
-# capacities come from short ladders (factor 4) and the padding is cheap by comparison.
+# Capacity policy (see the module docstring). A new compiled shape costs ~2-10 s of XLA
+# compilation against ~10-100 ms of work per frame, so every run should see only a handful:
+# short ladders, one box count for nearly every frame, and the object stage in chunks of boxes
+# of one rung (its cost grows with rows x slots, so only the boxes that need them get big
+# capacities).
 SCAN_BUCKET = 65536  # scans are padded to a multiple of this many points (KITTI: 131072)
-MIN_BOXES = 8  # boxes are padded to a power of two >= this
-POOL_LADDER = (4096, 16384, 65536, 262144)  # candidate rays of the scan (max_pool_rays)
-OBJECT_LADDER = (4096, 16384, 65536, 262144)  # occluded points per box; rays per box = 1/4
+MIN_BOXES = 16  # boxes are padded to a power of two >= this (KITTI frames: nearly always 16)
+POOL_LADDER = (4096, 32768)  # candidate rays of the scan (max_pool_rays), then the bound
+OBJECT_LADDER = (2048, 32768, 262144)  # occluded points per box (rays per box: 1/4), then bounds
+CHUNK_BOXES = (8, 2, 1)  # boxes per object-stage call at each rung of OBJECT_LADDER
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,20 +103,71 @@ class FrameSettings:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
 
+class ObjectChunk(NamedTuple):
+    """The object stage of some boxes of a frame, run with one set of capacities.
+
+    rows: (c,) int32 the box of each row (rows from ``count`` on repeat a box and are ignored).
+    count: the rows that hold boxes. capacities: the OcclusionConfig of this chunk (its
+    ``max_rays_per_object`` R and ``max_occluded_per_object`` O). objects: OccludedObject with
+    leading axis c, ``R + O`` slots (device arrays).
+    """
+
+    rows: np.ndarray
+    count: int
+    capacities: OcclusionConfig
+    objects: OccludedObject
+
+
 class FrameOcclusion(NamedTuple):
     """Ground and occlusion of one frame (device arrays).
 
-    ground: PolarGround / PlaneGround of the scan. objects: OccludedObject with leading axis M'
-    (the boxes padded to a power of two; rows >= ``num_boxes`` are masked). boxes: (M', 7) f32
-    padded boxes, box_mask (M',) bool. capacities: the OcclusionConfig the last stage ran with.
+    ground: PolarGround / PlaneGround of the scan. chunks: the object stage's ObjectChunks
+    (every box in one of them). boxes: (M', 7) f32 padded boxes, box_mask (M',) bool.
+    capacities: the pool's OcclusionConfig with the largest per-object capacities of the chunks.
+    ``objects`` (a property): every box's OccludedObject, leading axis M' (rows >= ``num_boxes``
+    are masked), its chunk's slots padded with masked ones to the widest chunk's (host NumPy,
+    assembled on access).
     """
 
     ground: Any
-    objects: OccludedObject
+    chunks: tuple[ObjectChunk, ...]
     boxes: jax.Array
     box_mask: jax.Array
     num_boxes: int
     capacities: OcclusionConfig
+
+    @property
+    def objects(self) -> OccludedObject:
+        return assemble_objects(self.chunks, int(self.box_mask.shape[0]))
+
+
+_PER_SLOT = ("points", "source", "mask")
+
+
+def assemble_objects(chunks: tuple[ObjectChunk, ...], num_rows: int) -> OccludedObject:
+    """The chunks' objects as one OccludedObject of ``num_rows`` rows (host NumPy): row i holds
+    box i (its chunk's layout: ray slots, then occluded slots, then masked padding); rows of no
+    chunk are all-masked zeros."""
+    host = jax.device_get([c.objects for c in chunks])
+    width = max((int(o.mask.shape[1]) for o in host), default=0)
+    out = {}
+    for name in OccludedObject._fields:
+        like = np.asarray(getattr(host[0], name)) if host else None
+        if name in _PER_SLOT:
+            tail = like.shape[2:] if like is not None else ((4,) if name == "points" else ())
+            dtype = like.dtype if like is not None else np.float32
+            out[name] = np.zeros((num_rows, width, *tail), dtype)
+        else:
+            out[name] = np.zeros(num_rows, like.dtype if like is not None else np.int32)
+    for chunk, objs in zip(chunks, host, strict=True):
+        rows = np.asarray(chunk.rows)[: chunk.count]
+        for name in OccludedObject._fields:
+            value = np.asarray(getattr(objs, name))[: chunk.count]
+            if name in _PER_SLOT:
+                out[name][rows, : value.shape[1]] = value
+            else:
+                out[name][rows] = value
+    return OccludedObject(**out)
 
 
 def ladder_size(need: int, ladder: tuple[int, ...], bound: int) -> int:
@@ -112,31 +190,102 @@ def pool_capacities(bounds: OcclusionConfig, n_candidates: int) -> OcclusionConf
     return dataclasses.replace(bounds, max_pool_rays=size)
 
 
+def _object_rung(bounds: OcclusionConfig, n_rays: int, n_steps: int) -> tuple[int, int, int]:
+    """(max_rays_per_object, max_occluded_per_object, rung index) for a need of ``n_rays``
+    rays and ``n_steps`` occluded points: the smallest rung of OBJECT_LADDER holding both
+    (rays = rung / 4), each capped at its bound; beyond the last rung, the bounds (index
+    ``len(OBJECT_LADDER)``). Capped or not, it holds the need or is exactly the bound that
+    ``occlude_scan`` applies, so the box's result is that of the bounds."""
+    need = max(int(n_steps), 4 * int(n_rays))
+    for i, rung in enumerate(OBJECT_LADDER):
+        if rung >= need:
+            rays = min(max(rung // 4, 1), bounds.max_rays_per_object)
+            return rays, min(rung, bounds.max_occluded_per_object), i
+    return bounds.max_rays_per_object, bounds.max_occluded_per_object, len(OBJECT_LADDER)
+
+
 def object_capacities(
     pool_config: OcclusionConfig, bounds: OcclusionConfig, n_rays: int, n_steps: int
 ) -> OcclusionConfig:
-    """Per-box capacities from the largest box's needs (rays, occluded steps): one rung of
-    OBJECT_LADDER holds both (rays = occluded / 4), each within ``bounds``."""
-    rung = ladder_size(
-        max(int(n_steps), 4 * int(n_rays)),
-        OBJECT_LADDER,
-        max(OBJECT_LADDER[-1], bounds.max_occluded_per_object),
+    """``pool_config`` with the per-object capacities for a need of ``n_rays`` rays and
+    ``n_steps`` occluded points: one rung of OBJECT_LADDER holds both (rays = occluded / 4),
+    each within ``bounds``; beyond the last rung, the bounds."""
+    rays, occluded, _ = _object_rung(bounds, n_rays, n_steps)
+    return dataclasses.replace(
+        pool_config, max_rays_per_object=rays, max_occluded_per_object=occluded
     )
+
+
+def object_chunks(
+    bounds: OcclusionConfig, n_rays, n_steps
+) -> list[tuple[np.ndarray, int, int, int]]:
+    """The object stage's chunks for boxes with needs ``n_rays``, ``n_steps`` (M,): a list of
+    (rows (c,) int32, count, max_rays_per_object, max_occluded_per_object). Boxes with equal
+    capacities (:func:`object_capacities` of each box's own need) share chunks of the rung's
+    CHUNK_BOXES rows (the smallest rung giving those capacities), in box order; the last chunk
+    of a group repeats its first box in the rows beyond ``count``."""
+    groups: dict[tuple[int, int], list[int]] = {}
+    size: dict[tuple[int, int], int] = {}
+    for i, (r, k) in enumerate(zip(np.asarray(n_rays), np.asarray(n_steps), strict=True)):
+        rays, occluded, rung = _object_rung(bounds, int(r), int(k))
+        key = (rays, occluded)
+        groups.setdefault(key, []).append(i)
+        size[key] = max(size.get(key, 0), CHUNK_BOXES[min(rung, len(CHUNK_BOXES) - 1)])
+    out = []
+    for key in sorted(groups):
+        boxes, c = groups[key], size[key]
+        for start in range(0, len(boxes), c):
+            part = boxes[start : start + c]
+            rows = np.array(part + [part[0]] * (c - len(part)), np.int32)
+            out.append((rows, len(part), *key))
+    return out
+
+
+# Each stage is compiled with a config holding only the fields it reads (the others at their
+# defaults), so that settings differing in another stage's bounds share its programs.
+_DEFAULT = OcclusionConfig()
+
+
+def _candidate_config(bounds: OcclusionConfig) -> OcclusionConfig:
+    return dataclasses.replace(_DEFAULT, min_point_distance=bounds.min_point_distance)
+
+
+def _pool_config(pool_config: OcclusionConfig) -> OcclusionConfig:
     return dataclasses.replace(
         pool_config,
-        max_occluded_per_object=min(rung, bounds.max_occluded_per_object),
-        max_rays_per_object=min(max(rung // 4, 1), bounds.max_rays_per_object),
+        max_rays_per_object=_DEFAULT.max_rays_per_object,
+        max_occluded_per_object=_DEFAULT.max_occluded_per_object,
     )
 
 
-@functools.partial(jax.jit, static_argnames=("ground_config", "ground_method", "config"))
-def _ground_and_candidates(
-    scan_xyz, scan_mask, boxes, box_mask, ground_key, *, ground_config, ground_method, config
-):
-    ground = fit_ground_model(
+def _object_config(bounds: OcclusionConfig, rays: int, occluded: int) -> OcclusionConfig:
+    return dataclasses.replace(
+        _DEFAULT,
+        max_rays_per_object=int(rays),
+        max_steps_per_ray=bounds.max_steps_per_ray,
+        max_occluded_per_object=int(occluded),
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("ground_config", "ground_method"))
+def _ground(scan_xyz, scan_mask, key, *, ground_config, ground_method):
+    """The scan's ground; the frame key's first split seeds the RANSAC plane."""
+    ground_key, _ = jax.random.split(key)
+    return fit_ground_model(
         scan_xyz, scan_mask, ground_config, key=ground_key, method=ground_method
     )
-    return ground, candidate_rays(scan_xyz, scan_mask, boxes, box_mask, config)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _chunk_objects(pool, rows, *, config):
+    """``occluded_points`` of the pool's rows ``rows`` (c,) (the rays are shared)."""
+    sub = pool._replace(
+        **{
+            name: jnp.take(getattr(pool, name), rows, axis=0)
+            for name in ("inside", "near", "first", "last", "n_lost", "n_rays", "n_steps")
+        }
+    )
+    return occluded_points(sub, config)
 
 
 def frame_key(seed: int, frame_id: str) -> jax.Array:
@@ -159,26 +308,42 @@ def occlude_frame(
       ``settings.occlusion``; only the number of masked slots differs.
     """
     boxes = np.asarray(boxes, np.float32).reshape(-1, 7)
+    m = len(boxes)
     scan = pad_scan(points, SCAN_BUCKET)
-    padded, box_mask = pad_boxes(boxes, padded_box_count(len(boxes)))
+    padded, box_mask = pad_boxes(boxes, padded_box_count(m))
     bounds = settings.occlusion
-    ground_key, _ = jax.random.split(key)
-    ground, cand = _ground_and_candidates(
+    ground = _ground(
         scan.points,
         scan.mask,
-        padded,
-        box_mask,
-        ground_key,
+        key,
         ground_config=settings.ground,
         ground_method=settings.ground_method,
-        config=bounds,
     )
+    cand = candidate_rays(scan.points, scan.mask, padded, box_mask, _candidate_config(bounds))
     pool_config = pool_capacities(bounds, int(jax.device_get(cand.n_candidates)))
-    pool = ray_pool(scan.points, scan.mask, padded, box_mask, ground, cand, pool_config)
-    n_rays, n_steps = (int(np.max(v)) for v in jax.device_get((pool.n_rays, pool.n_steps)))
-    capacities = object_capacities(pool_config, bounds, n_rays, n_steps)
-    objects = occluded_points(pool, capacities)
-    return FrameOcclusion(ground, objects, padded, box_mask, len(boxes), capacities)
+    pool = ray_pool(
+        scan.points, scan.mask, padded, box_mask, ground, cand, _pool_config(pool_config)
+    )
+    n_rays, n_steps = (np.asarray(v)[:m] for v in jax.device_get((pool.n_rays, pool.n_steps)))
+    chunks = tuple(
+        ObjectChunk(
+            rows,
+            count,
+            dataclasses.replace(
+                pool_config, max_rays_per_object=rays, max_occluded_per_object=occluded
+            ),
+            _chunk_objects(pool, rows, config=_object_config(bounds, rays, occluded)),
+        )
+        for rows, count, rays, occluded in object_chunks(bounds, n_rays, n_steps)
+    )
+    capacities = dataclasses.replace(
+        pool_config,
+        max_rays_per_object=max((c.capacities.max_rays_per_object for c in chunks), default=1),
+        max_occluded_per_object=max(
+            (c.capacities.max_occluded_per_object for c in chunks), default=1
+        ),
+    )
+    return FrameOcclusion(ground, chunks, padded, box_mask, m, capacities)
 
 
 def _uniform_in_boxes(key, boxes, shape):
@@ -193,19 +358,30 @@ def _uniform_in_boxes(key, boxes, shape):
 
 @functools.partial(jax.jit, static_argnames=("num_points", "occluded_fraction"))
 def sample_objects(
-    objects: OccludedObject, boxes, box_mask, key, *, num_points: int, occluded_fraction: float
+    objects: OccludedObject,
+    boxes,
+    box_mask,
+    key,
+    *,
+    num_points: int,
+    occluded_fraction: float,
+    index=None,
 ) -> dict[str, jax.Array]:
     """One sample of ``num_points`` points per object and mode (see the module docstring).
 
     Args:
       objects: OccludedObject with leading axis M; boxes (M, 7) f32, box_mask (M,) bool.
-      key: the frame key; object i uses ``fold_in(split(key)[1], i)``.
+      key: the frame key; object i uses ``fold_in(split(key)[1], index[i])``.
+      index: (M,) int32 each row's box number in its frame (default ``arange(M)``; a chunk of
+        the object stage passes its rows).
     Returns:
       ``points_<mode>`` (M, P, 4) f32 (x, y, z velodyne frame m, o) and ``mask_<mode>`` (M, P)
       bool for every mode of SAMPLE_MODES.
     """
     _, k_objects = jax.random.split(key)
-    keys = jax.vmap(lambda i: jax.random.fold_in(k_objects, i))(jnp.arange(box_mask.shape[0]))
+    if index is None:
+        index = jnp.arange(box_mask.shape[0])
+    keys = jax.vmap(lambda i: jax.random.fold_in(k_objects, i))(jnp.asarray(index, jnp.int32))
     measured = objects.mask & (objects.source == 0)
     masks = {
         "raw": measured,
@@ -213,13 +389,22 @@ def sample_objects(
         "occ_self": measured | (objects.mask & (objects.source == SOURCE_SELF)),
         "occ_obstacle": measured | (objects.mask & (objects.source == SOURCE_OBSTACLE)),
     }
+    # one sampler vmapped over the modes (the same keys, masks and occluded fraction per mode):
+    # the same numbers as a sampler per mode, and a quarter of the program to compile
+    names = tuple(masks)
+    fractions = jnp.array(
+        [0.0 if mode == "raw" else occluded_fraction for mode in names], jnp.float32
+    )
+    per_object = jax.vmap(
+        lambda k, p, m, f: sample_masked(k, p, m, num_points, f), in_axes=(0, 0, 0, None)
+    )
+    pts, ok = jax.vmap(per_object, in_axes=(None, None, 0, 0))(
+        keys, objects.points, jnp.stack([masks[mode] for mode in names]), fractions
+    )
     out = {}
-    for mode, mask in masks.items():
-        fraction = 0.0 if mode == "raw" else occluded_fraction
-        fn = lambda k, p, m, f=fraction: sample_masked(k, p, m, num_points, f)  # noqa: E731
-        pts, ok = jax.vmap(fn)(keys, objects.points, mask)
-        out[f"points_{mode}"] = pts.astype(jnp.float32)
-        out[f"mask_{mode}"] = ok & box_mask[:, None]
+    for i, mode in enumerate(names):
+        out[f"points_{mode}"] = pts[i].astype(jnp.float32)
+        out[f"mask_{mode}"] = ok[i] & box_mask[:, None]
     occ, occ_mask = out["points_occ"], out["mask_occ"]
     fill_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
     fill = jax.vmap(lambda k, b: _uniform_in_boxes(k, b[None], (1, num_points))[0])(
@@ -268,23 +453,30 @@ def process_frame(frame: Frame, settings: FrameSettings) -> dict[str, np.ndarray
         return out
     key = frame_key(settings.seed, frame.frame_id)
     occ = occlude_frame(frame.points, out["box"], settings, key)
-    samples = sample_objects(
-        occ.objects,
-        occ.boxes,
-        occ.box_mask,
-        key,
-        num_points=p,
-        occluded_fraction=float(settings.occluded_fraction),
-    )
-    obj = occ.objects
-    counts = {
-        "n_points": obj.n_measured,
-        "n_obstacle": obj.n_obstacle,
-        "n_self": obj.n_self,
-        "overflow": obj.n_overflow,
-    }
-    host = jax.device_get({**samples, **counts})
-    out.update({k: np.asarray(v)[:m] for k, v in host.items()})
-    for k in counts:
-        out[k] = out[k].astype(np.int32)
+    per_chunk = []
+    for chunk in occ.chunks:  # samples of each chunk of the object stage, box numbers as keys
+        obj = chunk.objects
+        samples = sample_objects(
+            obj,
+            out["box"][chunk.rows],
+            np.arange(len(chunk.rows)) < chunk.count,
+            key,
+            num_points=p,
+            occluded_fraction=float(settings.occluded_fraction),
+            index=chunk.rows,
+        )
+        counts = {
+            "n_points": obj.n_measured,
+            "n_obstacle": obj.n_obstacle,
+            "n_self": obj.n_self,
+            "overflow": obj.n_overflow,
+        }
+        per_chunk.append({**samples, **counts})
+    host = jax.device_get(per_chunk)
+    for name in host[0]:
+        like = np.asarray(host[0][name])
+        values = np.zeros((m, *like.shape[1:]), like.dtype)
+        for chunk, arrays in zip(occ.chunks, host, strict=True):
+            values[chunk.rows[: chunk.count]] = np.asarray(arrays[name])[: chunk.count]
+        out[name] = values.astype(np.int32) if name in counts else values
     return out

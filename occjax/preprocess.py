@@ -35,7 +35,8 @@ from occjax.data.kitti import frame_paths, load_frame
 from occjax.files import atomic_write_bytes, atomic_write_json
 from occjax.frame import SAMPLE_MODES, FrameSettings, process_frame
 
-CACHE_VERSION = 4  # 4: one sample per input mode, ladder capacities, content fingerprints
+CACHE_VERSION = 5  # 4: one sample per input mode, ladder capacities, content fingerprints;
+# 5: ground second pass, per-box object rungs (other slot arrays: other samples)
 PER_OBJECT = (
     "type",
     "occluded",

@@ -25,6 +25,17 @@ The train step is a pure function of (state, batch, rng) compiled with ``jax.jit
 replicated (batch norm statistics are over the global batch, so the result does not depend on
 the number of devices). PRNG: the step's key is ``fold_in(rng, step)`` with ``rng`` derived from
 ``config.seed``; it is split into augmentation and dropout keys.
+
+Training order (:func:`sharded_train_batches`), the same whatever the number of processes: the
+training split is cut by frames into S data shards (S = ``data.shards`` where set, else the
+process count; ``occjax.datasets``); each shard is shuffled per epoch from (seed, epoch, shard)
+and global batch i is the concatenation, in shard order, of every shard's batch i of
+``batch_size / S`` objects (steps per epoch: the smallest shard's count of full batches). With
+S = 1 this is the single shuffled order of ``input_pipeline.train_batches`` (seed, epoch). A run
+on P processes (``distributed.initialize``) holds S / P shards per process, each its rows of
+every batch, and gives the same training as one process with ``data.shards`` = S. Only process 0
+writes the workdir (lock, config, metrics, results, figures); checkpoints are written through
+orbax, which coordinates the processes (the workdir must be one shared folder).
 """
 
 from __future__ import annotations
@@ -50,6 +61,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from occjax import config as config_lib
 from occjax import input_pipeline, metrics
 from occjax.checkpoints import Checkpoints, TrainState
+from occjax.datasets import TrainShards, local_shards, num_data_shards, shard_objects, take_objects
 from occjax.files import append_json_line, atomic_write_bytes, atomic_write_json
 from occjax.models import feature_transform_regularizer, make_model
 
@@ -122,7 +134,13 @@ def class_weights(labels: np.ndarray, num_classes: int, mode: str) -> np.ndarray
     'none': all 1. 'inverse': ``n / (C_present * n_c)`` (balanced; mean over samples is 1).
     'sqrt_inverse': the square root of that, renormalised the same way. Absent classes get 0.
     """
-    counts = np.bincount(labels, minlength=num_classes).astype(np.float64)
+    return class_weights_from_counts(np.bincount(labels, minlength=num_classes), mode)
+
+
+def class_weights_from_counts(counts: np.ndarray, mode: str) -> np.ndarray:
+    """:func:`class_weights` from the (C,) objects per class."""
+    counts = np.asarray(counts).astype(np.float64)
+    num_classes = counts.shape[0]
     if mode == "none":
         return np.ones(num_classes, np.float32)
     if mode not in ("inverse", "sqrt_inverse"):
@@ -221,8 +239,11 @@ def make_eval_step(model_def: ModelDef) -> Callable:
 
 
 def make_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
-    """1-D mesh with axis 'data' over ``devices`` (default: all devices)."""
-    return Mesh(np.array(list(jax.devices() if devices is None else devices)), ("data",))
+    """1-D mesh with axis 'data' over ``devices`` (default: all devices of all processes,
+    process by process, so that each process's devices hold a contiguous block of rows)."""
+    if devices is None:
+        devices = sorted(jax.devices(), key=lambda d: (d.process_index, d.id))
+    return Mesh(np.array(list(devices)), ("data",))
 
 
 def compile_steps(
@@ -244,8 +265,9 @@ def compile_steps(
 def put_batch(mesh: Mesh, batch: dict) -> dict:
     """Places a global host batch on the mesh, sharded along its leading axis.
 
-    Every process holds the same global batch (the order is a function of (seed, epoch)); with
-    several processes (``jax.distributed``) each contributes its contiguous share of the rows.
+    Every process holds the same global batch (evaluation: every process holds the whole split);
+    with several processes (``jax.distributed``) each contributes its contiguous share of the
+    rows. Training batches are process-local (:func:`put_local_batch`).
     """
     n = mesh.devices.size
     for k, v in batch.items():
@@ -265,8 +287,142 @@ def put_batch(mesh: Mesh, batch: dict) -> dict:
     return {k: local(v) for k, v in batch.items()}
 
 
+def put_local_batch(mesh: Mesh, batch: dict) -> dict:
+    """Places this process's rows of a global batch (process p: rows ``[p B/P, (p+1) B/P)``,
+    the shape of every process's part the same) on the mesh as the global batch."""
+    count = jax.process_count()
+    if count == 1:
+        return put_batch(mesh, batch)
+    sharding = NamedSharding(mesh, PartitionSpec("data"))
+    n = mesh.devices.size
+    out = {}
+    for k, v in batch.items():
+        shape = (v.shape[0] * count, *v.shape[1:])
+        if shape[0] % n:
+            raise ValueError(f"batch {k!r} of {shape[0]} rows does not split over {n} devices")
+        out[k] = jax.make_array_from_process_local_data(sharding, v, shape)
+    return out
+
+
 def put_replicated(mesh: Mesh, tree: Any) -> Any:
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+    """``tree`` replicated over the mesh. With several processes every process passes the same
+    values; they are placed from host copies (arrays committed to a process's own device cannot
+    be moved to another process's)."""
+    sharding = NamedSharding(mesh, PartitionSpec())
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+
+    def put(x):
+        if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            data = jax.device_put(np.asarray(jax.random.key_data(x)), sharding)
+            return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return jax.device_put(x, sharding)
+        return jax.device_put(np.asarray(x), sharding)
+
+    return jax.tree_util.tree_map(put, tree)
+
+
+# ------------------------------------------------------------------------------ data shards
+
+
+def train_shards(train: Any, num_shards: int) -> TrainShards:
+    """This process's :class:`occjax.datasets.TrainShards` of ``train``: kept as they are when
+    ``train`` is one (checked against S and this process's shards), else ``train`` (Objects:
+    the whole training split) cut by frame (``occjax.datasets.shard_objects``)."""
+    mine = local_shards(num_shards)
+    if isinstance(train, TrainShards):
+        if train.num_shards != num_shards or sorted(train.shards) != list(mine):
+            raise ValueError(
+                f"the training data holds shards {sorted(train.shards)} of "
+                f"{train.num_shards}; process {jax.process_index()} of "
+                f"{jax.process_count()} needs shards {list(mine)} of {num_shards}"
+            )
+        return train
+    if num_shards == 1:
+        return TrainShards(1, {0: train})
+    parts = shard_objects(train, num_shards)
+    return TrainShards(num_shards, {s: parts[s] for s in mine})
+
+
+def _global_sum(x: np.ndarray) -> np.ndarray:
+    """The sum over processes of a host array (the array itself in one process)."""
+    if jax.process_count() == 1:
+        return np.asarray(x)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(np.asarray(x))).sum(axis=0)
+
+
+def shard_sizes(shards: TrainShards) -> np.ndarray:
+    """(S,) int64 objects of every shard of the run (gathered from all processes)."""
+    local = np.zeros(shards.num_shards, np.int64)
+    for s, objs in shards.shards.items():
+        local[s] = len(objs)
+    return _global_sum(local)
+
+
+def label_counts(shards: TrainShards, num_classes: int) -> np.ndarray:
+    """(C,) int64 training objects per class over all shards of the run."""
+    local = np.zeros(num_classes, np.int64)
+    for objs in shards.shards.values():
+        local += np.bincount(objs.labels, minlength=num_classes)[:num_classes]
+    return _global_sum(local)
+
+
+def sharded_train_batches(
+    shards: TrainShards,
+    batch_size: int,
+    seed: int,
+    epoch: int,
+    sizes: Sequence[int] | None = None,
+):
+    """This process's rows of every global training batch of one epoch (see the module
+    docstring): shard s is shuffled from ``(seed, epoch, s)`` (S = 1: ``(seed, epoch)``, the
+    order of ``input_pipeline.train_batches``), global batch i is the concatenation over s of
+    shard s's batch i of ``batch_size / S`` objects, and a process yields the part of its
+    shards (consecutive in s). ``sizes``: every shard's object count (default: this process's
+    shards, which must then be all of them)."""
+    count = shards.num_shards
+    if batch_size % count:
+        raise ValueError(
+            f"train.batch_size={batch_size} does not split into {count} data shards"
+        )
+    if count == 1:
+        yield from input_pipeline.train_batches(shards.shards[0], batch_size, seed, epoch)
+        return
+    if sizes is None:
+        if len(shards.shards) != count:
+            raise ValueError("sizes of the shards of the other processes are needed")
+        sizes = [len(shards.shards[s]) for s in range(count)]
+    per_shard = batch_size // count
+    smallest = int(np.argmin(sizes))
+    if sizes[smallest] < per_shard:
+        raise ValueError(
+            f"data shard {smallest} has {sizes[smallest]} training objects, fewer than "
+            f"train.batch_size / {count} shards = {per_shard}; lower the batch size or the "
+            "number of shards, or use more frames"
+        )
+    steps = int(min(sizes)) // per_shard
+    mine = sorted(shards.shards)
+    orders = {
+        s: np.random.default_rng([seed, epoch, s]).permutation(len(shards.shards[s]))
+        for s in mine
+    }
+    for i in range(steps):
+        parts = [
+            take_objects(shards.shards[s], orders[s][i * per_shard : (i + 1) * per_shard])
+            for s in mine
+        ]
+        yield {
+            k: np.concatenate([getattr(p, attr) for p in parts])
+            for k, attr in (
+                ("points", "points"),
+                ("mask", "mask"),
+                ("globals", "globals"),
+                ("labels", "labels"),
+            )
+        }
 
 
 # ------------------------------------------------------------------------------------ loops
@@ -285,7 +441,7 @@ def check_finite(losses: Sequence[float], first_step: int, epoch: int) -> None:
 def train_epoch(
     train_fn: Callable,
     state: TrainState,
-    objects: input_pipeline.Objects,
+    objects: input_pipeline.Objects | TrainShards,
     mesh: Mesh,
     rng: jax.Array,
     *,
@@ -293,9 +449,13 @@ def train_epoch(
     seed: int,
     epoch: int,
     host_sync_every: int,
+    sizes: Sequence[int] | None = None,
 ) -> tuple[TrainState, dict[str, float]]:
-    """One epoch over ``objects`` (order from (seed, epoch)); losses reach the host every
-    ``host_sync_every`` steps (and are checked). Returns (state, mean metrics)."""
+    """One epoch over ``objects`` (Objects: one shard; TrainShards: this process's shards, with
+    ``sizes`` those of all shards) in the order of :func:`sharded_train_batches`; losses reach
+    the host every ``host_sync_every`` steps (and are checked). Returns (state, mean metrics)."""
+    if not isinstance(objects, TrainShards):
+        objects = TrainShards(1, {0: objects})
     step0 = int(jax.device_get(state.step))
     pending, losses, correct, count, steps = [], [], 0, 0, 0
     t0 = time.perf_counter()
@@ -309,8 +469,8 @@ def train_epoch(
         count += sum(int(m["count"]) for m in host)
         pending.clear()
 
-    for batch in input_pipeline.train_batches(objects, batch_size, seed, epoch):
-        state, out = train_fn(state, put_batch(mesh, batch), rng)
+    for batch in sharded_train_batches(objects, batch_size, seed, epoch, sizes):
+        state, out = train_fn(state, put_local_batch(mesh, batch), rng)
         pending.append(out)
         steps += 1
         if len(pending) >= host_sync_every:
@@ -441,12 +601,30 @@ def train_and_evaluate(
     interruption would (no test evaluation; returns {}), for resume tests.
     """
     workdir = Path(workdir)
+    init_distributed(config)
     workdir.mkdir(parents=True, exist_ok=True)
-    lock = WorkdirLock(workdir)
+    lock = WorkdirLock(workdir) if jax.process_index() == 0 else None
     try:
         return _train_and_evaluate(config, workdir, datasets, stop_after_epoch, progress)
     finally:
-        lock.release()
+        if lock is not None:
+            lock.release()
+
+
+def init_distributed(config: ml_collections.ConfigDict) -> None:
+    """``jax.distributed.initialize`` with ``config.distributed`` (``initialize`` False: nothing;
+    done once per process). Empty address / 0 processes / process id -1 leave it to JAX's
+    cluster auto-detection (SLURM, Open MPI, Kubernetes JobSet, Cloud TPU). Cross-process
+    collectives on CPU use gloo (jax 0.10's default, set explicitly)."""
+    dist = config.get("distributed")
+    if dist is None or not dist.initialize or jax.distributed.is_initialized():
+        return
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(
+        coordinator_address=dist.coordinator_address or None,
+        num_processes=dist.num_processes or None,
+        process_id=dist.process_id if dist.process_id >= 0 else None,
+    )
 
 
 def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progress):
@@ -454,15 +632,9 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
 
     # --- 1. workdir and config ------------------------------------------------------------
     config_lib.validate_config(config)
-    if config.distributed.initialize:
-        jax.distributed.initialize(
-            coordinator_address=config.distributed.coordinator_address or None,
-            num_processes=config.distributed.num_processes or None,
-            process_id=(
-                config.distributed.process_id if config.distributed.process_id >= 0 else None
-            ),
-        )
     main_process = jax.process_index() == 0  # only process 0 writes logs, results and figures
+    if not main_process:
+        log = lambda *a, **k: None  # noqa: E731
     config_json = config_lib.to_json_dict(config)
     check_workdir_config(workdir, config_json)
     if main_process:
@@ -472,10 +644,13 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
 
     # --- 2. data and preprocessing -----------------------------------------------------------
     t_data = time.perf_counter()
+    num_shards = num_data_shards(config)
     if datasets is None:
         from occjax.datasets import prepare_datasets
 
-        datasets, data_record = prepare_datasets(config, progress=progress)
+        datasets, data_record = prepare_datasets(
+            config, progress=progress and main_process, num_shards=num_shards
+        )
     else:
         data_record = {
             "source": "in-memory",
@@ -484,10 +659,20 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
             "frames": {},
         }
     data_seconds = time.perf_counter() - t_data
+    train_data = train_shards(datasets["train"], num_shards)
+    sizes = shard_sizes(train_data)
+    train_counts = label_counts(train_data, num_classes)
+    num_objects = {}
     for name, objs in datasets.items():
-        counts = np.bincount(objs.labels, minlength=num_classes)
+        counts = (
+            train_counts
+            if name == "train"
+            else np.bincount(objs.labels, minlength=num_classes)[:num_classes]
+        )
+        num_objects[name] = int(counts.sum())
+        shard_note = f" in {num_shards} data shards" if name == "train" and num_shards > 1 else ""
         log(
-            f"{name}: {len(objs)} objects: "
+            f"{name}: {num_objects[name]} objects{shard_note}: "
             + ", ".join(f"{n} {c}" for n, c in zip(names, counts, strict=True))
         )
 
@@ -496,7 +681,7 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
     init_key, rng = jax.random.split(jax.random.key(int(config.seed)))
     model_def, params, batch_stats = build_model(config, init_key)
     tx, schedule = make_optimizer(train_cfg)
-    weights = class_weights(datasets["train"].labels, num_classes, train_cfg.class_weighting)
+    weights = class_weights_from_counts(train_counts, train_cfg.class_weighting)
     mesh = make_mesh()
     train_fn, eval_fn = compile_steps(
         mesh,
@@ -536,13 +721,14 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
             state, line = train_epoch(
                 train_fn,
                 state,
-                datasets["train"],
+                train_data,
                 mesh,
                 rng,
                 batch_size=int(train_cfg.batch_size),
                 seed=seed,
                 epoch=epoch,
                 host_sync_every=int(train_cfg.host_sync_every_steps),
+                sizes=sizes,
             )
             val, _ = evaluate(eval_fn, state, datasets["val"], mesh, eval_bs, num_classes, names)
             step = int(jax.device_get(state.step))
@@ -604,7 +790,9 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
             "best_epoch": best["epoch"],
             "best_val_mean_class_accuracy": best["val_mean_class_accuracy"],
             "class_names": list(names),
-            "num_objects": {k: len(v) for k, v in datasets.items()},
+            "num_objects": num_objects,
+            "data_shards": num_shards,
+            "processes": jax.process_count(),
             "majority_class_share": majority,
             "test": test,
             "devices": [str(d) for d in mesh.devices.flat],

@@ -29,6 +29,7 @@ from occjax.frame import (
     FrameSettings,
     frame_key,
     object_capacities,
+    object_chunks,
     occlude_frame,
     padded_box_count,
     pool_capacities,
@@ -218,20 +219,37 @@ def test_self_margin_only_moves_points_between_sources(real):
 
 def test_capacity_ladders_within_bounds():
     """Capacities are the smallest ladder rung holding the need, never above the bounds;
-    per-object rays are a quarter of the occluded slots (one rung for both)."""
+    per-object rays are a quarter of the occluded slots (one rung for both), per box, and boxes
+    of one rung share chunks of the object stage."""
     bounds = OcclusionConfig(max_pool_rays=20000, max_rays_per_object=3000,
                              max_occluded_per_object=70000)
     pool = lambda n: pool_capacities(bounds, n).max_pool_rays  # noqa: E731
     assert [pool(n) for n in (0, 1, 4096, 4097, 16384, 16385, 10**6)] == [
-        4096, 4096, 4096, 16384, 16384, 20000, 20000]
+        4096, 4096, 4096, 20000, 20000, 20000, 20000]
     obj = lambda rays, steps: object_capacities(bounds, bounds, rays, steps)  # noqa: E731
     c = obj(10, 100)
-    assert (c.max_rays_per_object, c.max_occluded_per_object) == (1024, 4096)
-    c = obj(1025, 100)  # 4 * rays > 4096: next rung
-    assert (c.max_rays_per_object, c.max_occluded_per_object) == (3000, 16384)
-    c = obj(10, 65537)  # beyond the last rung within the bounds: the bounds
+    assert (c.max_rays_per_object, c.max_occluded_per_object) == (512, 2048)
+    c = obj(513, 100)  # 4 * rays > 2048: next rung, rays capped at the bound
+    assert (c.max_rays_per_object, c.max_occluded_per_object) == (3000, 32768)
+    c = obj(10, 32769)  # the last rung, capped at the bounds
     assert (c.max_rays_per_object, c.max_occluded_per_object) == (3000, 70000)
-    assert [padded_box_count(m) for m in (0, 1, 8, 9, 16, 17, 40)] == [8, 8, 8, 16, 16, 32, 64]
+    c = obj(10, 10**6)  # beyond every rung: the bounds (what overflows is counted)
+    assert (c.max_rays_per_object, c.max_occluded_per_object) == (3000, 70000)
+    assert [padded_box_count(m) for m in (0, 1, 8, 9, 16, 17, 40)] == [
+        16, 16, 16, 16, 16, 32, 64]
+    # per box: 9 small boxes -> chunks of 8 (the second padded with its first box), one of the
+    # middle rung (a chunk of 2), two at the bounds (last rung capped, and beyond every rung)
+    n_rays = [10] * 9 + [3000, 10, 10]
+    n_steps = [100] * 9 + [100, 40000, 10**6]
+    chunks = object_chunks(bounds, n_rays, n_steps)
+    got = [(r.tolist(), n, rays, occ) for r, n, rays, occ in chunks]
+    assert got == [
+        ([0, 1, 2, 3, 4, 5, 6, 7], 8, 512, 2048),
+        ([8, 8, 8, 8, 8, 8, 8, 8], 1, 512, 2048),
+        ([9, 9], 1, 3000, 32768),
+        ([10], 1, 3000, 70000),
+        ([11], 1, 3000, 70000),
+    ]
 
 
 def test_long_rays_pool_sizes_and_overflow(real):

@@ -11,6 +11,8 @@ BENCHMARKS = {
     "train": "PointNet train / inference throughput against a PyTorch reference",
     "quality": "occlusion augmentation against the synthetic scenes' hidden ground truth",
     "realism": "synthetic scenes against real KITTI: box sizes, point counts, shapes per class",
+    "preprocess": "the training path's per-frame preprocessing, cold (fresh process, compiles)",
+    "gpu_check": "on an NVIDIA GPU: install jax[cuda12], run the train and occlusion benchmarks",
 }
 
 
