@@ -5,12 +5,8 @@ synthetic scenes generated once), :func:`make_splits` (frame-level train / val /
 ``occjax.preprocess.preprocess_frames`` per split (cached) and
 ``occjax.input_pipeline.model_inputs`` for ``config.input``.
 
-Data shards (the training order, see ``occjax.train``): the training split is cut by frames into
-S = :func:`num_data_shards` shards, shard s holding frames ``train[s::S]`` (the frames of
-``preprocess_frames(shard=(s, S))``). With several processes (``jax.distributed``) process p
-loads only its block of shards (:func:`local_shards`) and preprocesses only those training
-frames; the validation and test splits are preprocessed in parallel (each process its share
-``shard=(p, P)`` into the one shared cache folder, then every process reads them whole).
+With several processes (``jax.distributed``) each preprocesses only its share of the frames:
+see ``occjax.parallel``.
 """
 
 from __future__ import annotations
@@ -31,82 +27,9 @@ from occjax.data.splits import read_split_file, split_frames
 from occjax.frame import FrameSettings
 from occjax.ground import GroundConfig
 from occjax.occlusion import OcclusionConfig
+from occjax.parallel import TrainShards, barrier, local_shards, num_data_shards
 
 SPLITS = ("train", "val", "test")
-
-
-class TrainShards(NamedTuple):
-    """The shards of the training split that this process holds.
-
-    num_shards: S, the number of shards of the whole split (by frame, see the module docstring).
-    shards: {shard index: Objects} for this process's shards (all S of them in one process).
-    """
-
-    num_shards: int
-    shards: dict[int, input_pipeline.Objects]
-
-    @property
-    def num_objects(self) -> int:
-        """Objects of this process's shards."""
-        return sum(len(v) for v in self.shards.values())
-
-
-def num_data_shards(config: ml_collections.ConfigDict) -> int:
-    """S: ``config.data.shards`` where it is set and > 0, else the process count (1 without
-    ``jax.distributed``); S must be a multiple of the process count."""
-    data = config.get("data") if hasattr(config, "get") else None
-    shards = int((data.get("shards", 0) if data is not None else 0) or 0)
-    count = jax.process_count()
-    shards = shards if shards > 0 else count
-    if shards % count:
-        raise ValueError(
-            f"data.shards={shards} is not a multiple of the {count} processes of this run"
-        )
-    return shards
-
-
-def local_shards(num_shards: int) -> range:
-    """The shards process p of P holds: the contiguous block ``[p S/P, (p+1) S/P)`` (its rows
-    of every global batch, so that the batch can be assembled from process-local data)."""
-    count, index = jax.process_count(), jax.process_index()
-    if num_shards % count:
-        raise ValueError(f"{num_shards} data shards do not split over {count} processes")
-    k = num_shards // count
-    return range(index * k, (index + 1) * k)
-
-
-def take_objects(objects: input_pipeline.Objects, idx) -> input_pipeline.Objects:
-    """The objects at ``idx`` (an index array or a boolean mask)."""
-    return dataclasses.replace(
-        objects,
-        **{f.name: getattr(objects, f.name)[idx] for f in dataclasses.fields(objects)},
-    )
-
-
-def shard_objects(
-    objects: input_pipeline.Objects, num_shards: int, frames=None
-) -> list[input_pipeline.Objects]:
-    """``objects`` cut into ``num_shards`` shards by frame: shard s holds the objects of frames
-    ``frames[s::num_shards]`` (``frames``: the split's frame list; default: the frames of
-    ``objects`` in the order of their first object)."""
-    ids = np.asarray(objects.frame_ids)
-    if frames is None:
-        _, first = np.unique(ids, return_index=True)
-        frames = ids[np.sort(first)]
-    position = {str(f): i for i, f in enumerate(frames)}
-    try:
-        shard = np.array([position[str(f)] % num_shards for f in ids], np.int64)
-    except KeyError as err:
-        raise ValueError(f"an object of frame {err.args[0]!r}, not in the frame list") from None
-    return [take_objects(objects, shard == s) for s in range(num_shards)]
-
-
-def barrier(name: str) -> None:
-    """All processes wait here (no-op in a single process)."""
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(name)
 
 
 class DataInfo(NamedTuple):

@@ -74,8 +74,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from occjax.ground import PlaneGround, PolarGround, sector_weights
-from occjax.xla_cpu import any_rows, cumsum, first_true, materialize, min_cols
+from occjax import ray_box, ray_ground
+from occjax.xla_cpu import any_rows, cumsum, first_true, materialize
 
 SOURCE_MEASURED, SOURCE_OBSTACLE, SOURCE_SELF = 0, 1, 2
 
@@ -166,308 +166,21 @@ class OccludedObject(NamedTuple):
     n_rays: jax.Array
 
 
-class _Boxes(NamedTuple):
-    """Per-box constants (leading axis M), f32; see ``_box_constants``."""
-
-    cx: jax.Array  # centre
-    cy: jax.Array
-    cz: jax.Array
-    hl: jax.Array  # half sizes
-    hw: jax.Array
-    hh: jax.Array
-    c: jax.Array  # cos / sin yaw
-    s: jax.Array
-    ox: jax.Array  # the sensor origin in the box frame
-    oy: jax.Array
-    oz: jax.Array
-    u1x: jax.Array  # azimuth wedge of the footprint seen from the sensor: from u1 to u2
-    u1y: jax.Array
-    u2x: jax.Array
-    u2y: jax.Array
-    all_az: jax.Array  # bool: the footprint surrounds the sensor's vertical axis
-    r_min: jax.Array  # horizontal distance range of the footprint from the sensor
-    r_max: jax.Array
-    z_bot: jax.Array
-    z_top: jax.Array
-
-
-def _box_constants(boxes) -> _Boxes:
-    """_Boxes of (M, 7) boxes (x, y, z, l, w, h, yaw)."""
-    b = jnp.asarray(boxes, jnp.float32)
-    cx, cy, cz = b[:, 0], b[:, 1], b[:, 2]
-    hl, hw, hh = b[:, 3] / 2, b[:, 4] / 2, b[:, 5] / 2
-    c, s = jnp.cos(b[:, 6]), jnp.sin(b[:, 6])
-    ox, oy = -(c * cx + s * cy), -(-s * cx + c * cy)
-    oz = -cz
-    # footprint corners, their azimuths about the centre's direction
-    sx = jnp.array([1.0, 1.0, -1.0, -1.0], jnp.float32)
-    sy = jnp.array([1.0, -1.0, -1.0, 1.0], jnp.float32)
-    lx, ly = sx[None] * hl[:, None], sy[None] * hw[:, None]
-    kx = cx[:, None] + c[:, None] * lx - s[:, None] * ly
-    ky = cy[:, None] + s[:, None] * lx + c[:, None] * ly
-    rc = jnp.hypot(cx, cy)
-    ucx = jnp.where(rc > 0, cx / jnp.where(rc > 0, rc, 1.0), 1.0)
-    ucy = jnp.where(rc > 0, cy / jnp.where(rc > 0, rc, 1.0), 0.0)
-    ux, uy = ucx[:, None], ucy[:, None]
-    delta = jnp.arctan2(ux * ky - uy * kx, ux * kx + uy * ky)
-    widen = 1e-4  # rad; the wedge only has to be conservative
-    d1, d2 = jnp.min(delta, axis=1) - widen, jnp.max(delta, axis=1) + widen
-    dx = jnp.maximum(jnp.abs(ox) - hl, 0.0)
-    dy = jnp.maximum(jnp.abs(oy) - hw, 0.0)
-    around = (dx == 0) & (dy == 0)  # the footprint contains the sensor's xy
-    all_az = around | (d2 - d1 >= jnp.pi - 1e-3)
-    tol = 1e-3  # m
-    return _Boxes(
-        cx=cx,
-        cy=cy,
-        cz=cz,
-        hl=hl,
-        hw=hw,
-        hh=hh,
-        c=c,
-        s=s,
-        ox=ox,
-        oy=oy,
-        oz=oz,
-        u1x=ucx * jnp.cos(d1) - ucy * jnp.sin(d1),
-        u1y=ucx * jnp.sin(d1) + ucy * jnp.cos(d1),
-        u2x=ucx * jnp.cos(d2) - ucy * jnp.sin(d2),
-        u2y=ucx * jnp.sin(d2) + ucy * jnp.cos(d2),
-        all_az=all_az,
-        r_min=jnp.maximum(jnp.hypot(dx, dy) - tol, 0.0),
-        r_max=jnp.max(jnp.hypot(kx, ky), axis=1) + tol,
-        z_bot=cz - hh - tol,
-        z_top=cz + hh + tol,
-    )
-
-
-def _inside(bx: _Boxes, x, y, z, margin: float = 0.0):
-    """Point in box (faces included), each side grown by ``margin`` m: the predicate of
-    points_in_boxes, in f32. Broadcasts."""
-    rx, ry, rz = x - bx.cx, y - bx.cy, z - bx.cz
-    u = bx.c * rx + bx.s * ry
-    v = -bx.s * rx + bx.c * ry
-    return (
-        (jnp.abs(u) <= bx.hl + margin)
-        & (jnp.abs(v) <= bx.hw + margin)
-        & (jnp.abs(rz) <= bx.hh + margin)
-    )
-
-
-def _coarse(bx: _Boxes, x, y, z, r):
-    """Conservative test that the ray through P (from P on) can meet the box. Broadcasts.
-
-    True whenever some ``lam * P`` with ``lam >= 1`` lies in the box: P's azimuth is in the
-    footprint's wedge, P is no farther than the footprint, and the ray's height over the
-    footprint's horizontal distances ``[r_min, r_max]`` meets ``[z_bot, z_top]``.
-    """
-    wedge = bx.all_az | (((bx.u1x * y - bx.u1y * x) >= 0) & ((x * bx.u2y - y * bx.u2x) >= 0))
-    z1, z2 = z * bx.r_min, z * bx.r_max
-    height = (jnp.maximum(z1, z2) >= bx.z_bot * r) & (jnp.minimum(z1, z2) <= bx.z_top * r)
-    return wedge & (r <= bx.r_max) & height
-
-
-def _slab(bx: _Boxes, x, y, z):
-    """Interval ``[lo, hi]`` of ``lam`` with ``lam * P`` in the box (empty: lo > hi). Broadcasts."""
-    du = bx.c * x + bx.s * y
-    dv = -bx.s * x + bx.c * y
-
-    def axis(o, d, h):
-        par = d == 0
-        inv = 1.0 / jnp.where(par, 1.0, d)
-        t1, t2 = (-h - o) * inv, (h - o) * inv
-        inside = jnp.abs(o) <= h
-        lo = jnp.where(par, jnp.where(inside, -jnp.inf, jnp.inf), jnp.minimum(t1, t2))
-        hi = jnp.where(par, jnp.where(inside, jnp.inf, -jnp.inf), jnp.maximum(t1, t2))
-        return lo, hi
-
-    lo_u, hi_u = axis(bx.ox, du, bx.hl)
-    lo_v, hi_v = axis(bx.oy, dv, bx.hw)
-    lo_z, hi_z = axis(bx.oz, z, bx.hh)
-    return jnp.maximum(jnp.maximum(lo_u, lo_v), lo_z), jnp.minimum(jnp.minimum(hi_u, hi_v), hi_z)
-
-
-def _lam(k, step_over_d):
-    """Ray parameter of step k: ``(L + k s) / L``."""
-    return 1.0 + k * step_over_d
-
-
-def _step_range(bx: _Boxes, x, y, z, step_over_d):
-    """First and last in-box step (f32) of rays P for boxes (broadcasting), first >= 1.
-
-    Steps come from the slab interval; each end is then settled by the point predicate on the
-    generated point (rounding at a face moves it by at most one step).
-    """
-    lo, hi = _slab(bx, x, y, z)
-    inv = 1.0 / step_over_d
-    k_lo = jnp.ceil(jnp.clip((lo - 1.0) * inv, -1.0, 2.0**30))
-    k_hi = jnp.floor(jnp.clip((hi - 1.0) * inv, -2.0, 2.0**30))
-
-    def ok(k):
-        lam = _lam(k, step_over_d)
-        return _inside(bx, x * lam, y * lam, z * lam) & (k >= 1)
-
-    first = jnp.where(ok(k_lo - 1), k_lo - 1, jnp.where(ok(k_lo), k_lo, k_lo + 1))
-    last = jnp.where(ok(k_hi + 1), k_hi + 1, jnp.where(ok(k_hi), k_hi, k_hi - 1))
-    first = jnp.maximum(first, 1.0)
-    last = jnp.where(lo <= hi, last, -1.0)
-    return first, last
-
-
 # ------------------------------------------------------------------------------------ ground
-
-
-def _first_below_linear(a, b, t_lo, t_hi, dist, step):
-    """First step k >= 1 (f32) with ``a t_k + b < 0`` and ``t_lo <= t_k < t_hi``, t_k = L + k s.
-
-    One linear piece ``f(t) = a t + b`` of the height above ground along the ray; broadcasts;
-    ``inf`` where there is none.
-    """
-    ka = jnp.maximum(jnp.ceil((t_lo - dist) / step), 1.0)
-    kb = jnp.ceil((t_hi - dist) / step) - 1.0  # the last step strictly before t_hi
-    below_a = a * (dist + ka * step) + b < 0
-    neg = a < 0
-    root = -b / jnp.where(neg, a, -1.0)  # f decreasing: below for t > root
-    kr = jnp.maximum(jnp.floor((root - dist) / step) + 1.0, ka)
-    kr = jnp.where(a * (dist + kr * step) + b < 0, kr, kr + 1.0)  # rounding at the root
-    k = jnp.where(below_a, ka, jnp.where(neg, kr, jnp.inf))
-    return jnp.where((k <= kb) & (ka <= kb), k, jnp.inf)
-
-
-class _PolarPieces(NamedTuple):
-    """The polar ground model as linear pieces along a ray (see ``_polar_pieces``).
-
-    table: (S, P + W, 4) f32 per sector s and piece j: slope dg/dr and intercept of sector s, then
-      of sector s + 1; P = B + 1 pieces, padded with W copies of the last.
-    knots: (P + 1 + W,) f32 piece j spans ranges [knots[j], knots[j + 1]); inf-padded.
-    """
-
-    table: jax.Array
-    knots: jax.Array
-
-
-def _polar_pieces(ground: PolarGround, pad: int) -> _PolarPieces:
-    heights = jnp.asarray(ground.heights, jnp.float32)  # (S, B)
-    centres = jnp.asarray(ground.bin_centres, jnp.float32)  # (B,)
-    # pieces j = 0..B between knots [0, c_0, ..., c_B-1, inf], heights [g_0, g_0, ..., g_B-1, g_B-1]
-    g_ext = jnp.concatenate([heights[:, :1], heights, heights[:, -1:]], axis=1)  # (S, B + 2)
-    c_ext = jnp.concatenate([jnp.zeros(1), centres, jnp.full(1, jnp.inf)])  # (B + 2,)
-    width = c_ext[1:] - c_ext[:-1]
-    slope = jnp.where(jnp.isfinite(width), (g_ext[:, 1:] - g_ext[:, :-1]) / width, 0.0)
-    # height above ground on piece j: (zeta - slope rho) t + icpt
-    icpt = slope * c_ext[None, :-1] - g_ext[:, :-1]
-    per = jnp.stack([slope, icpt, jnp.roll(slope, -1, 0), jnp.roll(icpt, -1, 0)], axis=-1)
-    per = jnp.concatenate([per, jnp.repeat(per[:, -1:], pad, axis=1)], axis=1)
-    knots = jnp.concatenate([c_ext, jnp.full(pad, jnp.inf)])
-    return _PolarPieces(per, knots)
-
-
-def _polar_first_below(pieces: _PolarPieces, x, y, z, dist, step, start, width: int):
-    """First below-ground step (C,) f32 (inf: none) over pieces ``start .. start + width - 1``."""
-    num_sectors = pieces.table.shape[0]
-    s0, _, w = sector_weights(jnp.arctan2(y, x), num_sectors)
-    tab = jax.vmap(lambda s, j: jax.lax.dynamic_slice(pieces.table, (s, j, 0), (1, width, 4)))(
-        s0, start
-    )[:, 0]  # (C, width, 4): one contiguous row slice per ray
-    kn = jax.vmap(lambda j: jax.lax.dynamic_slice(pieces.knots, (j,), (width + 1,)))(start)
-    wc = w[:, None]
-    sl = (1 - wc) * tab[..., 0] + wc * tab[..., 2]
-    ic = (1 - wc) * tab[..., 1] + wc * tab[..., 3]
-    rho = jnp.sqrt(x * x + y * y) / dist  # dr / dt
-    inv_rho = jnp.where(rho > 0, 1.0 / jnp.where(rho > 0, rho, 1.0), jnp.inf)[:, None]
-    t_knots = jnp.where(kn == 0, 0.0, kn * inv_rho)
-    k = _first_below_linear(
-        (z / dist)[:, None] - sl * rho[:, None],
-        ic,
-        t_knots[:, :-1],
-        t_knots[:, 1:],
-        dist[:, None],
-        step,
-    )
-    return min_cols(k)
-
-
-def _first_below_full(ground, x, y, z, dist, step):
-    """First below-ground step (C,) f32 of the rays through P over the whole ray (inf: never).
-
-    Along a ray ``Q = t * P / L`` the ground height is linear in t on each piece (one piece for a
-    plane; for the polar model, between consecutive range-bin centres, constant before the first
-    and after the last), so the first step below each piece is solved in closed form.
-    """
-    if ground is None:
-        return jnp.full(dist.shape, jnp.inf, jnp.float32)
-    if isinstance(ground, PlaneGround):
-        coef = jnp.asarray(ground.coef, jnp.float32)
-        a = (z - coef[0] * x - coef[1] * y) / dist
-        return _first_below_linear(a, -coef[2], 0.0, jnp.inf, dist, step)
-    if isinstance(ground, PolarGround):
-        pieces = _polar_pieces(ground, 0)
-        n_pieces = pieces.table.shape[1]
-        start = jnp.zeros(dist.shape, jnp.int32)
-        return _polar_first_below(pieces, x, y, z, dist, step, start, n_pieces)
-    raise TypeError(
-        f"occlusion: ground must be PolarGround, PlaneGround or None, got {type(ground).__name__}"
-    )
 
 
 def ray_stops(ground, xyz, config: OcclusionConfig = OcclusionConfig()):
     """Last valid step index of the rays through points xyz (C, 3) -> (C,) int32.
 
     ``min(first below-ground step - 1, last step within max_range)``; 0 where not even step 1 is
-    valid. Exact closed form over the whole ray (see ``_first_below_full``).
+    valid. Exact closed form over the whole ray (``occjax.ray_ground.first_below_full``).
     """
     xyz = jnp.asarray(xyz, jnp.float32)
     x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     dist = jnp.maximum(jnp.sqrt(x * x + y * y + z * z), config.min_point_distance)
-    k = _first_below_full(ground, x, y, z, dist, config.step)
-    return _cut(k, dist, config).astype(jnp.int32)
+    k = ray_ground.first_below_full(ground, x, y, z, dist, config.step)
+    return ray_ground.last_valid_step(k, dist, config).astype(jnp.int32)
 
-
-def _cut(k_ground, dist, config: OcclusionConfig):
-    """Last valid step (f32) from the first below-ground step and max_range."""
-    k_range = jnp.floor((config.max_range - dist) / config.step)
-    return jnp.clip(jnp.minimum(k_ground - 1.0, k_range), 0.0, 2.0**30)
-
-
-def _pool_stops(ground, px, py, pz, dist, first, last, ok, config: OcclusionConfig):
-    """Last valid step (C,) f32 of the pooled rays, and (M, C) bool: unresolved (overflow).
-
-    Only the steps up to each ray's last in-box step (any box) matter. For the polar model the
-    pieces are solved over a window of ``ground_window`` pieces from the first step; rays whose
-    in-box steps reach beyond it without a below-ground step in it get all pieces, in a second
-    pool of ``max_long_rays``; rays that fit neither are unresolved for the boxes concerned.
-    """
-    step = config.step
-    no = jnp.zeros(first.shape, bool)
-    if not isinstance(ground, PolarGround):
-        return _cut(_first_below_full(ground, px, py, pz, dist, step), dist, config), no
-    window, long_cap = config.ground_window, config.max_long_rays
-    pieces = _polar_pieces(ground, window)
-    n_pieces = pieces.table.shape[1] - window
-    rho = jnp.sqrt(px * px + py * py) / dist
-    r_first = rho * (dist + step)
-    start = jnp.searchsorted(pieces.knots[: n_pieces + 1], r_first, side="right") - 1
-    start = jnp.clip(start, 0, n_pieces - 1).astype(jnp.int32)
-    k_win = materialize(_polar_first_below(pieces, px, py, pz, dist, step, start, window), start[0])
-    r_end = pieces.knots[start + window]  # ranges the window covers: [.., r_end)
-    beyond = ok & (first <= last) & (rho * (dist + last * step) >= r_end) & jnp.isinf(k_win)
-    long_any = any_rows(beyond)
-
-    def solve_long(size):  # the first `size` long rays get all pieces
-        def solve(k_win):
-            idx, long_ok, _ = first_true(long_any, size)
-            k_long = _first_below_full(ground, px[idx], py[idx], pz[idx], dist[idx], step)
-            return k_win.at[jnp.where(long_ok, idx, first.shape[1])].set(k_long, mode="drop")
-
-        return solve
-
-    # few rays are long (far occluders): solve them at the smallest size that holds them all
-    sizes = sorted({min(s, long_cap) for s in (64, 512)} | {long_cap})
-    n_long = jnp.sum(long_any.astype(jnp.int32))
-    branch = jnp.searchsorted(jnp.asarray(sizes[:-1], jnp.int32), n_long, side="left")
-    k = jax.lax.switch(branch, [solve_long(s) for s in sizes], k_win)
-    unresolved = long_any & (cumsum(long_any.astype(jnp.int32)) > long_cap)
-    return _cut(k, dist, config), beyond & unresolved[None, :]
 
 
 # ------------------------------------------------------------------------------------ rays
@@ -527,9 +240,10 @@ def _scan_arrays(scan_xyz, scan_mask, boxes, box_mask, config: OcclusionConfig):
 
 
 def _coarse_rows(x, y, z, r, valid, boxes, box_ok):
-    """(M, N) bool: the conservative per-box candidate test ``_coarse`` of every valid point."""
-    col = jax.tree_util.tree_map(lambda v: v[:, None], _box_constants(boxes))
-    return _coarse(col, x, y, z, r) & valid & box_ok[:, None]
+    """(M, N) bool: the conservative per-box candidate test (``occjax.ray_box.coarse``) of
+    every valid point."""
+    col = jax.tree_util.tree_map(lambda v: v[:, None], ray_box.box_constants(boxes))
+    return ray_box.coarse(col, x, y, z, r) & valid & box_ok[:, None]
 
 
 def _candidates(scan_xyz, scan_mask, boxes, box_mask, config: OcclusionConfig) -> Candidates:
@@ -567,13 +281,13 @@ def _ray_pool(
     px, py, pz, step_over_dist = pool[:, 0], pool[:, 1], pool[:, 2], pool[:, 3]
     pdist = config.step / step_over_dist
     ok = pool_ok & box_ok[:, None]
-    col = jax.tree_util.tree_map(lambda v: v[:, None], _box_constants(boxes))
-    inside_p = _inside(col, px, py, pz) & ok  # (M, pool_size)
-    near_p = (_inside(col, px, py, pz, config.self_margin) & ok) | inside_p
-    first, last = _step_range(col, px, py, pz, step_over_dist)
+    col = jax.tree_util.tree_map(lambda v: v[:, None], ray_box.box_constants(boxes))
+    inside_p = ray_box.inside(col, px, py, pz) & ok  # (M, pool_size)
+    near_p = (ray_box.inside(col, px, py, pz, config.self_margin) & ok) | inside_p
+    first, last = ray_box.step_range(col, px, py, pz, step_over_dist)
     last = jnp.where(ok, last, -1.0)
     inside_p, near_p, first, last = materialize((inside_p, near_p, first, last), n_pool)
-    stop, unresolved = _pool_stops(ground, px, py, pz, pdist, first, last, ok, config)
+    stop, unresolved = ray_ground.pool_stops(ground, px, py, pz, pdist, first, last, ok, config)
     last = materialize(jnp.where(unresolved, -1.0, jnp.minimum(last, stop)), n_pool)
     n_lost = n_lost + jnp.sum(unresolved, axis=1).astype(jnp.int32)
     has_steps = first <= last
@@ -662,7 +376,7 @@ def _objects(pool: RayPool, config: OcclusionConfig) -> OccludedObject:
     per_slot = materialize(_rows(info, ray), total[0])  # (n_boxes, n_occ_slots, 7)
     j = jnp.arange(n_occ_slots, dtype=i32)[None]
     k = per_slot[..., 4] + (j.astype(f32) - per_slot[..., 5])
-    lam = _lam(k, per_slot[..., 3])
+    lam = ray_box.ray_scale(k, per_slot[..., 3])
     occ_ok = j < total[:, None]
     occ_pts = jnp.where(occ_ok[..., None], per_slot[..., :3] * lam[..., None], 0.0)
     occ_src = jnp.where(occ_ok, jnp.where(per_slot[..., 6] > 0, SOURCE_SELF, SOURCE_OBSTACLE), 0)

@@ -26,24 +26,15 @@ replicated (batch norm statistics are over the global batch, so the result does 
 the number of devices). PRNG: the step's key is ``fold_in(rng, step)`` with ``rng`` derived from
 ``config.seed``; it is split into augmentation and dropout keys.
 
-Training order (:func:`sharded_train_batches`), the same whatever the number of processes: the
-training split is cut by frames into S data shards (S = ``data.shards`` where set, else the
-process count; ``occjax.datasets``); each shard is shuffled per epoch from (seed, epoch, shard)
-and global batch i is the concatenation, in shard order, of every shard's batch i of
-``batch_size / S`` objects (steps per epoch: the smallest shard's count of full batches). With
-S = 1 this is the single shuffled order of ``input_pipeline.train_batches`` (seed, epoch). A run
-on P processes (``distributed.initialize``) holds S / P shards per process, each its rows of
-every batch, and gives the same training as one process with ``data.shards`` = S. Only process 0
-writes the workdir (lock, config, metrics, results, figures); checkpoints are written through
-orbax, which coordinates the processes (the workdir must be one shared folder).
+Training order and processes: ``occjax.parallel`` (data shards by frame, the same order
+whatever the number of processes; only process 0 writes the workdir, orbax coordinates
+the checkpoints).
 """
 
 from __future__ import annotations
 
-import fcntl
 import json
 import math
-import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -61,9 +52,22 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from occjax import config as config_lib
 from occjax import input_pipeline, metrics
 from occjax.checkpoints import Checkpoints, TrainState
-from occjax.datasets import TrainShards, local_shards, num_data_shards, shard_objects, take_objects
 from occjax.files import append_json_line, atomic_write_bytes, atomic_write_json
 from occjax.models import feature_transform_regularizer, make_model
+from occjax.parallel import (
+    TrainShards,
+    init_distributed,
+    label_counts,
+    make_mesh,
+    num_data_shards,
+    put_batch,
+    put_local_batch,
+    put_replicated,
+    shard_sizes,
+    sharded_train_batches,
+    train_shards,
+)
+from occjax.workdir import WorkdirLock, check_workdir_config, read_metrics
 
 # ------------------------------------------------------------------------------- model and state
 
@@ -235,15 +239,7 @@ def make_eval_step(model_def: ModelDef) -> Callable:
     return eval_step
 
 
-# ----------------------------------------------------------------------------------------- mesh
-
-
-def make_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
-    """1-D mesh with axis 'data' over ``devices`` (default: all devices of all processes,
-    process by process, so that each process's devices hold a contiguous block of rows)."""
-    if devices is None:
-        devices = sorted(jax.devices(), key=lambda d: (d.process_index, d.id))
-    return Mesh(np.array(list(devices)), ("data",))
+# ----------------------------------------------------------------------------------------- steps
 
 
 def compile_steps(
@@ -260,169 +256,6 @@ def compile_steps(
     )
     evaluate = jax.jit(eval_step, in_shardings=(replicated, batched), out_shardings=replicated)
     return train, evaluate
-
-
-def put_batch(mesh: Mesh, batch: dict) -> dict:
-    """Places a global host batch on the mesh, sharded along its leading axis.
-
-    Every process holds the same global batch (evaluation: every process holds the whole split);
-    with several processes (``jax.distributed``) each contributes its contiguous share of the
-    rows. Training batches are process-local (:func:`put_local_batch`).
-    """
-    n = mesh.devices.size
-    for k, v in batch.items():
-        if v.shape[0] % n:
-            raise ValueError(f"batch {k!r} of {v.shape[0]} rows does not split over {n} devices")
-    sharding = NamedSharding(mesh, PartitionSpec("data"))
-    if jax.process_count() == 1:
-        return jax.device_put(batch, sharding)
-    pid, count = jax.process_index(), jax.process_count()
-
-    def local(v):
-        rows = v.shape[0] // count
-        return jax.make_array_from_process_local_data(
-            sharding, v[pid * rows : (pid + 1) * rows], v.shape
-        )
-
-    return {k: local(v) for k, v in batch.items()}
-
-
-def put_local_batch(mesh: Mesh, batch: dict) -> dict:
-    """Places this process's rows of a global batch (process p: rows ``[p B/P, (p+1) B/P)``,
-    the shape of every process's part the same) on the mesh as the global batch."""
-    count = jax.process_count()
-    if count == 1:
-        return put_batch(mesh, batch)
-    sharding = NamedSharding(mesh, PartitionSpec("data"))
-    n = mesh.devices.size
-    out = {}
-    for k, v in batch.items():
-        shape = (v.shape[0] * count, *v.shape[1:])
-        if shape[0] % n:
-            raise ValueError(f"batch {k!r} of {shape[0]} rows does not split over {n} devices")
-        out[k] = jax.make_array_from_process_local_data(sharding, v, shape)
-    return out
-
-
-def put_replicated(mesh: Mesh, tree: Any) -> Any:
-    """``tree`` replicated over the mesh. With several processes every process passes the same
-    values; they are placed from host copies (arrays committed to a process's own device cannot
-    be moved to another process's)."""
-    sharding = NamedSharding(mesh, PartitionSpec())
-    if jax.process_count() == 1:
-        return jax.device_put(tree, sharding)
-
-    def put(x):
-        if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
-            data = jax.device_put(np.asarray(jax.random.key_data(x)), sharding)
-            return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
-        if isinstance(x, jax.Array) and not x.is_fully_addressable:
-            return jax.device_put(x, sharding)
-        return jax.device_put(np.asarray(x), sharding)
-
-    return jax.tree_util.tree_map(put, tree)
-
-
-# ------------------------------------------------------------------------------ data shards
-
-
-def train_shards(train: Any, num_shards: int) -> TrainShards:
-    """This process's :class:`occjax.datasets.TrainShards` of ``train``: kept as they are when
-    ``train`` is one (checked against S and this process's shards), else ``train`` (Objects:
-    the whole training split) cut by frame (``occjax.datasets.shard_objects``)."""
-    mine = local_shards(num_shards)
-    if isinstance(train, TrainShards):
-        if train.num_shards != num_shards or sorted(train.shards) != list(mine):
-            raise ValueError(
-                f"the training data holds shards {sorted(train.shards)} of "
-                f"{train.num_shards}; process {jax.process_index()} of "
-                f"{jax.process_count()} needs shards {list(mine)} of {num_shards}"
-            )
-        return train
-    if num_shards == 1:
-        return TrainShards(1, {0: train})
-    parts = shard_objects(train, num_shards)
-    return TrainShards(num_shards, {s: parts[s] for s in mine})
-
-
-def _global_sum(x: np.ndarray) -> np.ndarray:
-    """The sum over processes of a host array (the array itself in one process)."""
-    if jax.process_count() == 1:
-        return np.asarray(x)
-    from jax.experimental import multihost_utils
-
-    return np.asarray(multihost_utils.process_allgather(np.asarray(x))).sum(axis=0)
-
-
-def shard_sizes(shards: TrainShards) -> np.ndarray:
-    """(S,) int64 objects of every shard of the run (gathered from all processes)."""
-    local = np.zeros(shards.num_shards, np.int64)
-    for s, objs in shards.shards.items():
-        local[s] = len(objs)
-    return _global_sum(local)
-
-
-def label_counts(shards: TrainShards, num_classes: int) -> np.ndarray:
-    """(C,) int64 training objects per class over all shards of the run."""
-    local = np.zeros(num_classes, np.int64)
-    for objs in shards.shards.values():
-        local += np.bincount(objs.labels, minlength=num_classes)[:num_classes]
-    return _global_sum(local)
-
-
-def sharded_train_batches(
-    shards: TrainShards,
-    batch_size: int,
-    seed: int,
-    epoch: int,
-    sizes: Sequence[int] | None = None,
-):
-    """This process's rows of every global training batch of one epoch (see the module
-    docstring): shard s is shuffled from ``(seed, epoch, s)`` (S = 1: ``(seed, epoch)``, the
-    order of ``input_pipeline.train_batches``), global batch i is the concatenation over s of
-    shard s's batch i of ``batch_size / S`` objects, and a process yields the part of its
-    shards (consecutive in s). ``sizes``: every shard's object count (default: this process's
-    shards, which must then be all of them)."""
-    count = shards.num_shards
-    if batch_size % count:
-        raise ValueError(
-            f"train.batch_size={batch_size} does not split into {count} data shards"
-        )
-    if count == 1:
-        yield from input_pipeline.train_batches(shards.shards[0], batch_size, seed, epoch)
-        return
-    if sizes is None:
-        if len(shards.shards) != count:
-            raise ValueError("sizes of the shards of the other processes are needed")
-        sizes = [len(shards.shards[s]) for s in range(count)]
-    per_shard = batch_size // count
-    smallest = int(np.argmin(sizes))
-    if sizes[smallest] < per_shard:
-        raise ValueError(
-            f"data shard {smallest} has {sizes[smallest]} training objects, fewer than "
-            f"train.batch_size / {count} shards = {per_shard}; lower the batch size or the "
-            "number of shards, or use more frames"
-        )
-    steps = int(min(sizes)) // per_shard
-    mine = sorted(shards.shards)
-    orders = {
-        s: np.random.default_rng([seed, epoch, s]).permutation(len(shards.shards[s]))
-        for s in mine
-    }
-    for i in range(steps):
-        parts = [
-            take_objects(shards.shards[s], orders[s][i * per_shard : (i + 1) * per_shard])
-            for s in mine
-        ]
-        yield {
-            k: np.concatenate([getattr(p, attr) for p in parts])
-            for k, attr in (
-                ("points", "points"),
-                ("mask", "mask"),
-                ("globals", "globals"),
-                ("labels", "labels"),
-            )
-        }
 
 
 # ------------------------------------------------------------------------------------ loops
@@ -517,72 +350,6 @@ def evaluate(
     return report, probs
 
 
-# ------------------------------------------------------------------------------------ workdir
-
-
-class WorkdirLock:
-    """An exclusive lock on ``<workdir>/.lock`` (flock): one run per workdir at a time."""
-
-    def __init__(self, workdir: Path):
-        self.path = workdir / ".lock"
-        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
-        try:
-            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(self.fd)
-            raise RuntimeError(
-                f"{workdir} is in use by another run (lock {self.path}); wait "
-                "for it to finish or use another --workdir"
-            ) from None
-
-    def release(self) -> None:
-        if self.fd is not None:
-            fcntl.flock(self.fd, fcntl.LOCK_UN)
-            os.close(self.fd)
-            self.fd = None
-
-
-def read_metrics(path: Path, up_to_epoch: int) -> list[dict]:
-    """Lines of metrics.jsonl with epoch <= up_to_epoch (later ones are from a lost epoch; a
-    line cut short by a kill is dropped)."""
-    if not path.is_file():
-        return []
-    lines = []
-    for text in path.read_text().splitlines():
-        try:
-            lines.append(json.loads(text))
-        except json.JSONDecodeError:
-            continue
-    return [x for x in lines if isinstance(x, dict) and x.get("epoch", 1 << 30) <= up_to_epoch]
-
-
-def check_workdir_config(workdir: Path, config_json: dict) -> None:
-    """Raises ValueError when ``workdir/config.json`` holds another config (except
-    ``train.epochs``, which may change to extend a run)."""
-    path = workdir / "config.json"
-    if not path.is_file():
-        return
-    old = config_lib.upgrade_legacy(json.loads(path.read_text()))
-    a, b = json.loads(json.dumps(old)), json.loads(json.dumps(config_json))  # deep copies
-    a.get("train", {}).pop("epochs", None)
-    b.get("train", {}).pop("epochs", None)
-    if a != b:
-        diff = sorted(_diff_keys(a, b))
-        raise ValueError(
-            f"{path} holds a run with a different config (differs at "
-            f"{', '.join(diff[:8])}); use another --workdir or delete that one"
-        )
-
-
-def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for k in set(a) | set(b):
-            out += _diff_keys(a.get(k), b.get(k), f"{prefix}{k}.")
-        return out
-    return [] if a == b else [prefix.rstrip(".")]
-
-
 # ------------------------------------------------------------------------------------ main loop
 
 
@@ -609,22 +376,6 @@ def train_and_evaluate(
     finally:
         if lock is not None:
             lock.release()
-
-
-def init_distributed(config: ml_collections.ConfigDict) -> None:
-    """``jax.distributed.initialize`` with ``config.distributed`` (``initialize`` False: nothing;
-    done once per process). Empty address / 0 processes / process id -1 leave it to JAX's
-    cluster auto-detection (SLURM, Open MPI, Kubernetes JobSet, Cloud TPU). Cross-process
-    collectives on CPU use gloo (jax 0.10's default, set explicitly)."""
-    dist = config.get("distributed")
-    if dist is None or not dist.initialize or jax.distributed.is_initialized():
-        return
-    jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(
-        coordinator_address=dist.coordinator_address or None,
-        num_processes=dist.num_processes or None,
-        process_id=dist.process_id if dist.process_id >= 0 else None,
-    )
 
 
 def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progress):

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from occjax.bench import torch_pointnet
 from occjax.bench import train as bench
 from occjax.models import PointNet, feature_transform_regularizer
 
@@ -161,8 +162,8 @@ def test_torch_twin_parameter_count(d, c, width):
     jax_model = PointNet(d, c, width=width, rngs=nnx.Rngs(0))
     n_jax = sum(x.size for x in jax.tree.leaves(nnx.state(jax_model, nnx.Param)))
     for impl in ("linear", "conv1d"):
-        torch_model = bench.make_torch_pointnet(d, c, width=width, impl=impl)
-        assert bench.torch_param_count(torch_model) == n_jax
+        torch_model = torch_pointnet.make_torch_pointnet(d, c, width=width, impl=impl)
+        assert torch_pointnet.torch_param_count(torch_model) == n_jax
 
 
 @needs_torch
@@ -177,8 +178,8 @@ def test_torch_twin_computes_the_same_function(impl):
     for tnet in (jax_model.input_tnet, jax_model.feature_tnet):
         k = tnet.out.kernel
         k[...] = 0.01 * jax.random.normal(jax.random.key(7), k.shape)
-    torch_model = bench.make_torch_pointnet(d, c, width=width, dropout_rate=0.0, impl=impl)
-    assert bench.copy_jax_to_torch(jax_model, torch_model) == len(
+    torch_model = torch_pointnet.make_torch_pointnet(d, c, width=width, dropout_rate=0.0, impl=impl)
+    assert torch_pointnet.copy_jax_to_torch(jax_model, torch_model) == len(
         jax.tree.leaves(nnx.state(jax_model, (nnx.Param, nnx.BatchStat)))
     )
     pts = np.random.default_rng(0).normal(size=(6, 40, d)).astype(np.float32)
@@ -211,7 +212,7 @@ def test_torch_twin_computes_the_same_function(impl):
     tl, tt = torch_model(torch.from_numpy(pts))
     tloss = torch.nn.functional.cross_entropy(
         tl, torch.from_numpy(labels)
-    ) + bench.torch_regularizer(tt)
+    ) + torch_pointnet.torch_regularizer(tt)
     tloss.backward()
     compare(jl, tl, tol=1e-3)
     assert float(jloss) == pytest.approx(float(tloss.detach()), rel=1e-4)

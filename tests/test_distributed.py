@@ -27,7 +27,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 from train_helpers import shapes_dataset, tiny_config  # noqa: E402
 
-from occjax import datasets, input_pipeline, preprocess, train  # noqa: E402
+from occjax import input_pipeline, parallel, preprocess, train  # noqa: E402
 
 SHARDS = 2
 SPLIT_SIZES = {"train": 96, "val": 48, "test": 48}  # objects; 4 per frame
@@ -174,19 +174,19 @@ def metrics_lines(workdir: Path) -> list[dict]:
 def test_shard_batches_do_not_depend_on_the_process_count():
     """Global batch i = the shards' batches i, in shard order; S = 1 is train_batches."""
     objs = toy_splits()["train"]
-    one = list(train.sharded_train_batches(train.TrainShards(1, {0: objs}), 16, 3, 2))
+    one = list(parallel.sharded_train_batches(parallel.TrainShards(1, {0: objs}), 16, 3, 2))
     ref = list(input_pipeline.train_batches(objs, 16, 3, 2))
     assert len(one) == len(ref) == 6
     for a, b in zip(one, ref, strict=True):
         for k in a:
             np.testing.assert_array_equal(a[k], b[k])
-    parts = datasets.shard_objects(objs, SHARDS)
+    parts = parallel.shard_objects(objs, SHARDS)
     frames = list(dict.fromkeys(objs.frame_ids.tolist()))
     for s, part in enumerate(parts):
         assert set(part.frame_ids.tolist()) == set(frames[s::SHARDS])
-    whole = list(train.sharded_train_batches(train.train_shards(objs, SHARDS), 16, 3, 2))
+    whole = list(parallel.sharded_train_batches(parallel.train_shards(objs, SHARDS), 16, 3, 2))
     per_process = [
-        list(train.sharded_train_batches(train.TrainShards(SHARDS, {s: parts[s]}), 16, 3, 2,
+        list(parallel.sharded_train_batches(parallel.TrainShards(SHARDS, {s: parts[s]}), 16, 3, 2,
                                          sizes=[len(p) for p in parts]))
         for s in range(SHARDS)
     ]
@@ -197,7 +197,7 @@ def test_shard_batches_do_not_depend_on_the_process_count():
                 batch[k], np.concatenate([per_process[s][i][k] for s in range(SHARDS)])
             )
     with pytest.raises(ValueError, match="does not split into 2 data shards"):
-        next(train.sharded_train_batches(train.train_shards(objs, SHARDS), 15, 3, 2))
+        next(parallel.sharded_train_batches(parallel.train_shards(objs, SHARDS), 15, 3, 2))
 
 
 def test_two_processes_train_the_single_process_epoch(tmp_path, monkeypatch):

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from occjax import ground
+from occjax import gp, ground
 from occjax.data.boxes import box_bottom_z, labels_to_boxes
 from occjax.data.dataset import list_frames
 from occjax.data.kitti import load_frame, read_velodyne
@@ -38,7 +38,7 @@ def test_gp_filter_smoother_matches_numpy_gp():
     loc = np.sort(rng.uniform(2.0, 30.0, 25))
     z = -1.7 + 0.03 * loc + 0.2 * np.sin(loc / 5) + 0.03 * rng.normal(size=25)
     obs = rng.random(25) < 0.6
-    mean, var, acc = ground.gp_filter_smoother(
+    mean, var, acc = gp.gp_filter_smoother(
         loc.astype(np.float32), z.astype(np.float32), obs, cfg, gate=False
     )
     np.testing.assert_array_equal(np.asarray(acc), obs)
@@ -57,7 +57,7 @@ def test_gate_rejects_step_and_accepts_ground():
     z = np.full_like(loc, -1.73)
     z[10:14] = -1.1  # an obstacle's side, 0.6 m up
     z[20] = -2.9  # a multipath point far below the ground
-    mean, _, acc = ground.gp_filter_smoother(loc, z, np.ones_like(loc, bool), cfg)
+    mean, _, acc = gp.gp_filter_smoother(loc, z, np.ones_like(loc, bool), cfg)
     acc = np.asarray(acc)
     assert acc[:10].all() and not acc[10:14].any() and acc[14:20].all() and not acc[20]
     np.testing.assert_allclose(np.asarray(mean), -1.73, atol=1e-3)
@@ -74,17 +74,17 @@ def test_second_pass_rejects_an_object_plateau_after_a_gap():
     plateau = (loc >= 25.0) & (loc < 30.0)
     z[plateau] = -1.53
     obs = np.ones_like(loc, bool)
-    _, _, acc = ground.gp_filter_smoother(loc, z, obs, cfg)
+    _, _, acc = gp.gp_filter_smoother(loc, z, obs, cfg)
     assert np.asarray(acc)[plateau].all()  # the failure: the plateau is taken for ground
     flagged = plateau | (loc == 31.0)
-    mean, _, acc = ground.ground_profile(loc, z, obs, cfg, obstacle=flagged)
+    mean, _, acc = gp.ground_profile(loc, z, obs, cfg, obstacle=flagged)
     acc = np.asarray(acc)
     assert not acc[plateau].any() and acc[~plateau].all()
     np.testing.assert_allclose(np.asarray(mean), -1.73, atol=2e-3)
     # without the second pass the flags change nothing
     off = dataclasses.replace(cfg, second_pass=False)
-    _, _, acc_off = ground.ground_profile(loc, z, obs, off, obstacle=flagged)
-    np.testing.assert_array_equal(np.asarray(acc_off), np.asarray(ground.gp_filter_smoother(
+    _, _, acc_off = gp.ground_profile(loc, z, obs, off, obstacle=flagged)
+    np.testing.assert_array_equal(np.asarray(acc_off), np.asarray(gp.gp_filter_smoother(
         loc, z, obs, cfg)[2]))
 
 
@@ -99,11 +99,11 @@ def test_second_pass_takes_back_ground_below_a_raised_strip():
     strip = (loc >= 15.0) & (loc < 24.0)
     z[strip] = -1.48
     obs = np.ones_like(loc, bool)
-    _, _, acc1 = ground.gp_filter_smoother(loc, z, obs, cfg)
+    _, _, acc1 = gp.gp_filter_smoother(loc, z, obs, cfg)
     acc1 = np.asarray(acc1)
     step_up, step_down = loc == 15.0, loc == 24.0
     assert not acc1[step_up | step_down].any() and acc1[~(step_up | step_down)].all()
-    _, _, acc2 = ground.ground_profile(loc, z, obs, cfg)
+    _, _, acc2 = gp.ground_profile(loc, z, obs, cfg)
     assert np.asarray(acc2).all()
 
 

@@ -65,7 +65,7 @@ def test_step_on_the_ground_is_kept_by_ray_stops(name):
     assert np.asarray(ray_stops(GROUNDS[name], P, CFG)).tolist() == [4]
 
 
-# occlude_scan's windowed polar crossing (occlusion._pool_stops -> _polar_first_below) tests the
+# occlude_scan's windowed polar crossing (ray_ground.pool_stops -> _polar_first_below) tests the
 # height above ground as a * t + b < 0 with a = z / L - slope * rho rounded to float32 (-1/3
 # here, t = 6, b = 2): op by op that is exactly 0 (kept), but compiled, XLA:CPU contracts it into
 # a fused multiply-add and gets -6e-8 (below), so step 4 is dropped. The literal rule (float32
@@ -73,7 +73,7 @@ def test_step_on_the_ground_is_kept_by_ray_stops(name):
 POLAR_TIE_BUG = pytest.mark.xfail(
     strict=True,
     reason="issue 12: occlude_scan's windowed PolarGround crossing drops a step exactly on the "
-    "ground (float32 rounding of the closed form; occjax/occlusion.py)",
+    "ground (float32 rounding of the closed form; occjax/ray_ground.py first_below_linear)",
 )
 
 

@@ -18,7 +18,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 from train_helpers import shapes_dataset, tiny_config  # noqa: E402
 
-from occjax import input_pipeline, train  # noqa: E402
+from occjax import input_pipeline, parallel, train  # noqa: E402
 
 TIMING = ("samples_per_second", "train_seconds")
 
@@ -149,7 +149,7 @@ def test_batch_norm_train_vs_eval(full_run):
     model_def, params, stats = train.build_model(cfg, jax.random.key(0))
     tx, _ = train.make_optimizer(cfg.train)
     aug = input_pipeline.AugmentConfig(**cfg.train.augment.to_dict())
-    mesh = train.make_mesh()
+    mesh = parallel.make_mesh()
     step, ev = train.compile_steps(
         mesh,
         train.make_train_step(
@@ -157,11 +157,11 @@ def test_batch_norm_train_vs_eval(full_run):
         ),
         train.make_eval_step(model_def),
     )
-    state = train.put_replicated(mesh, train.init_state(params, stats, tx))
+    state = parallel.put_replicated(mesh, train.init_state(params, stats, tx))
     old_leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state.batch_stats)]
     objs = shapes_dataset(16, 32, 0)
     batch = {"points": objs.points, "mask": objs.mask, "labels": objs.labels}
-    new, out = step(state, train.put_batch(mesh, batch), jax.random.key(1))
+    new, out = step(state, parallel.put_batch(mesh, batch), jax.random.key(1))
     new_leaves = jax.tree_util.tree_leaves(new.batch_stats)
     assert any(not np.allclose(a, b) for a, b in zip(old_leaves, new_leaves, strict=True))
     assert int(new.step) == 1 and int(out["count"]) == 16
@@ -170,8 +170,8 @@ def test_batch_norm_train_vs_eval(full_run):
         "points": np.concatenate([a.points[:4], b.points[4:]]),
         "mask": np.concatenate([a.mask[:4], b.mask[4:]]),
     }
-    pa = np.asarray(ev(new, train.put_batch(mesh, {"points": a.points, "mask": a.mask})))
-    pm = np.asarray(ev(new, train.put_batch(mesh, mixed)))
+    pa = np.asarray(ev(new, parallel.put_batch(mesh, {"points": a.points, "mask": a.mask})))
+    pm = np.asarray(ev(new, parallel.put_batch(mesh, mixed)))
     np.testing.assert_allclose(pa[:4], pm[:4], atol=1e-5)
     assert not np.allclose(pa[4:], pm[4:], atol=1e-3)
     np.testing.assert_allclose(pa.sum(-1), 1.0, atol=1e-5)
@@ -183,7 +183,7 @@ SHARDED = textwrap.dedent(
     import jax, numpy as np
     sys.path.insert(0, {tests!r})
     from train_helpers import shapes_dataset, tiny_config
-    from occjax import input_pipeline, train
+    from occjax import input_pipeline, parallel, train
     assert len(jax.devices()) == 4, jax.devices()
     cfg = tiny_config()
     cfg.train.lr = 1e-4  # Adam's first steps are ~lr * sign(g): keep last-bit sign flips small
@@ -193,16 +193,16 @@ SHARDED = textwrap.dedent(
         model_def, params, stats = train.build_model(cfg, jax.random.key(0))
         tx, _ = train.make_optimizer(cfg.train)
         aug = input_pipeline.AugmentConfig(**cfg.train.augment.to_dict())
-        mesh = train.make_mesh(devices)
+        mesh = parallel.make_mesh(devices)
         step, ev = train.compile_steps(
             mesh, train.make_train_step(model_def, tx, augment=aug, regularizer_weight=1e-3,
                                         weights=np.ones(3)), train.make_eval_step(model_def))
-        state = train.put_replicated(mesh, train.init_state(params, stats, tx))
-        rng = train.put_replicated(mesh, jax.random.key(5))
+        state = parallel.put_replicated(mesh, train.init_state(params, stats, tx))
+        rng = parallel.put_replicated(mesh, jax.random.key(5))
         losses = []
         for epoch in (1, 2):
             for batch in input_pipeline.train_batches(objs, 16, 0, epoch):
-                batch = train.put_batch(mesh, batch)
+                batch = parallel.put_batch(mesh, batch)
                 if name == "four":
                     assert len(batch["points"].sharding.device_set) == 4
                 state, m = step(state, batch, rng)

@@ -54,6 +54,14 @@ from typing import Any
 
 import numpy as np
 
+from occjax.bench.torch_pointnet import (
+    AUGMENT,
+    LEARNING_RATE,
+    REGULARIZER_WEIGHT,
+    TorchRunner,
+    torch_available,
+)
+
 PRESETS = {
     # name: (batch, points, input_dim, width)
     "full": (32, 512, 4, 1.0),
@@ -63,7 +71,6 @@ INSTALL_HINT = (
     "PyTorch is needed for this benchmark (optional 'bench' extra): run `make install-bench` "
     "(or `.venv/bin/pip install -e '.[bench]'`; a CPU build is enough)"
 )
-AUGMENT = dict(rotate=True, scale_min=0.9, scale_max=1.1, jitter_sigma=0.01, jitter_clip=0.05)
 # glibc malloc settings for both frameworks (same process): keep freed memory in the process
 # instead of handing every large temporary back to the kernel (mmap / munmap), which costs a
 # page fault per 4 KiB page and zeroing on every step. Set by re-executing the CLI.
@@ -71,192 +78,6 @@ MALLOC_TUNABLES = (
     "glibc.malloc.arena_max=1:glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=17179869184"
 )
 REEXEC_ENV = "OCCJAX_BENCH_REEXEC"
-LEARNING_RATE = 1e-3
-REGULARIZER_WEIGHT = 0.001
-
-
-# ------------------------------------------------------------------------------ PyTorch model
-
-
-def torch_available() -> bool:
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def make_torch_pointnet(
-    input_dim: int,
-    num_classes: int,
-    *,
-    width: float = 1.0,
-    dropout_rate: float = 0.3,
-    impl: str = "linear",
-):
-    """The PyTorch twin of :class:`occjax.models.PointNet` (module names mirror the NNX ones).
-
-    ``forward(points (B, N, D)) -> (logits (B, C), feature_transform (B, F, F))``; no mask (all
-    points valid). Batch norm: momentum 0.1, eps 1e-5 (= the JAX model's Flax momentum 0.9).
-    ``impl``: 'linear' (nn.Linear on (B*N, C)) or 'conv1d' (nn.Conv1d(k=1) on (B, C, N)).
-    """
-    import torch
-    from torch import nn
-
-    from occjax.models.pointnet import HEAD_FC, MLP1, MLP2, TNET_FC, TNET_MLP, scaled_width
-
-    if impl not in ("linear", "conv1d"):
-        raise ValueError(f"--torch-impl must be linear or conv1d, got {impl!r}")
-    conv = impl == "conv1d"
-
-    def w(c):
-        return scaled_width(c, width)
-
-    class SharedMLP(nn.Module):
-        def __init__(self, cin, widths):
-            super().__init__()
-            dims = (cin, *widths)
-            layer = (lambda a, b: nn.Conv1d(a, b, 1)) if conv else nn.Linear
-            self.linears = nn.ModuleList(
-                [layer(a, b) for a, b in zip(dims[:-1], dims[1:], strict=True)]
-            )
-            self.norms = nn.ModuleList([nn.BatchNorm1d(b, eps=1e-5, momentum=0.1) for b in widths])
-
-        def forward(self, x):  # linear: (B*N, C); conv1d: (B, C, N)
-            for lin, bn in zip(self.linears, self.norms, strict=True):
-                x = torch.relu(bn(lin(x)))
-            return x
-
-    class FCStack(nn.Module):
-        def __init__(self, cin, widths, dropout):
-            super().__init__()
-            dims = (cin, *widths)
-            self.linears = nn.ModuleList(
-                [nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:], strict=True)]
-            )
-            self.norms = nn.ModuleList([nn.BatchNorm1d(b, eps=1e-5, momentum=0.1) for b in widths])
-            self.dropout = nn.Dropout(dropout) if dropout is not None else None
-
-        def forward(self, x):
-            for lin, bn in zip(self.linears, self.norms, strict=True):
-                x = torch.relu(bn(lin(x)))
-                if self.dropout is not None:
-                    x = self.dropout(x)
-            return x
-
-    def pool(h, b, n):  # max over points -> (B, C)
-        if conv:
-            return h.amax(dim=2)
-        return h.view(b, n, -1).amax(dim=1)
-
-    def flat(x):  # (B, N, C) -> layer input layout
-        b, n, c = x.shape
-        return x.transpose(1, 2) if conv else x.reshape(b * n, c)
-
-    def unflat(h, b, n):  # layer output layout -> (B, N, C)
-        return h.transpose(1, 2) if conv else h.view(b, n, -1)
-
-    class TNet(nn.Module):
-        def __init__(self, k):
-            super().__init__()
-            self.k = k
-            self.mlp = SharedMLP(k, tuple(w(c) for c in TNET_MLP))
-            self.fc = FCStack(w(TNET_MLP[-1]), tuple(w(c) for c in TNET_FC), None)
-            self.out = nn.Linear(w(TNET_FC[-1]), k * k)
-            with torch.no_grad():
-                self.out.weight.zero_()
-                self.out.bias.copy_(torch.eye(k).reshape(-1))
-
-        def forward(self, x):  # (B, N, k) -> (B, k, k)
-            b, n, _ = x.shape
-            g = pool(self.mlp(flat(x)), b, n)
-            return self.out(self.fc(g)).view(b, self.k, self.k)
-
-    class PointNet(nn.Module):
-        def __init__(self):
-            super().__init__()
-            mlp1 = tuple(w(c) for c in MLP1)
-            mlp2 = tuple(w(c) for c in MLP2[1:])
-            head = tuple(w(c) for c in HEAD_FC)
-            self.feature_dim = mlp1[-1]
-            self.input_tnet = TNet(input_dim)
-            self.mlp1 = SharedMLP(input_dim, mlp1)
-            self.feature_tnet = TNet(self.feature_dim)
-            self.mlp2 = SharedMLP(self.feature_dim, mlp2)
-            self.head = FCStack(mlp2[-1], head, dropout_rate)
-            self.classifier = nn.Linear(head[-1], num_classes)
-
-        def forward(self, points):
-            b, n, _ = points.shape
-            x = torch.bmm(points, self.input_tnet(points))
-            x = unflat(self.mlp1(flat(x)), b, n)
-            transform = self.feature_tnet(x)
-            x = torch.bmm(x, transform)
-            g = pool(self.mlp2(flat(x)), b, n)
-            return self.classifier(self.head(g)), transform
-
-    return PointNet()
-
-
-def torch_regularizer(transform, weight: float = REGULARIZER_WEIGHT):
-    """``weight * mean_b ||I - A A^T||_F^2`` (torch)."""
-    import torch
-
-    eye = torch.eye(transform.shape[-1], dtype=transform.dtype)
-    diff = eye - torch.bmm(transform, transform.transpose(1, 2))
-    return weight * diff.square().sum(dim=(1, 2)).mean()
-
-
-def torch_augment(points, gen):
-    """The JAX step's augmentation (``AUGMENT``) in torch: rotation about z, scale, jitter."""
-    import torch
-
-    b = points.shape[0]
-    theta = torch.rand(b, 1, generator=gen) * (2 * np.pi)
-    c, s = torch.cos(theta), torch.sin(theta)
-    x, y, z = points[..., 0], points[..., 1], points[..., 2]
-    xyz = torch.stack([c * x - s * y, s * x + c * y, z], dim=-1)
-    lo, hi = AUGMENT["scale_min"], AUGMENT["scale_max"]
-    xyz = xyz * (lo + (hi - lo) * torch.rand(b, 1, 1, generator=gen))
-    noise = AUGMENT["jitter_sigma"] * torch.randn(xyz.shape, generator=gen)
-    xyz = xyz + noise.clamp(-AUGMENT["jitter_clip"], AUGMENT["jitter_clip"])
-    return torch.cat([xyz, points[..., 3:]], dim=-1)
-
-
-def copy_jax_to_torch(jax_model, torch_model) -> int:
-    """Loads a :class:`occjax.models.PointNet`'s parameters and batch statistics into its
-    twin from :func:`make_torch_pointnet`. Returns the number of tensors copied."""
-    import torch
-    from flax import nnx
-
-    names = {
-        "kernel": "weight",
-        "bias": "bias",
-        "scale": "weight",
-        "mean": "running_mean",
-        "var": "running_var",
-    }
-    target = dict(torch_model.named_parameters()) | dict(torch_model.named_buffers())
-    copied = 0
-    for path, var in nnx.to_flat_state(nnx.state(jax_model, (nnx.Param, nnx.BatchStat))):
-        *mods, leaf = (str(p) for p in path)
-        key = ".".join([*mods, names[leaf]])
-        if key not in target:
-            raise KeyError(f"JAX parameter {'/'.join(map(str, path))} has no torch twin {key!r}")
-        value = np.asarray(var.get_value() if hasattr(var, "get_value") else var.value)
-        dest = target[key]
-        if leaf == "kernel":
-            value = value.T.reshape(dest.shape)  # (in, out) -> (out, in) or (out, in, 1)
-        if tuple(value.shape) != tuple(dest.shape):
-            raise ValueError(f"{key}: JAX shape {value.shape} != torch shape {tuple(dest.shape)}")
-        with torch.no_grad():
-            dest.copy_(torch.from_numpy(np.array(value, dtype=np.float32, copy=True)))
-        copied += 1
-    return copied
-
-
-def torch_param_count(model) -> int:
-    return sum(p.numel() for p in model.parameters())
 
 
 # ------------------------------------------------------------------------------------ timing
@@ -371,7 +192,7 @@ class JaxRunner:
         import optax
         from flax import nnx
 
-        from occjax import input_pipeline
+        from occjax import input_pipeline, parallel
         from occjax import train as occ_train
         from occjax.models import make_model
 
@@ -396,12 +217,12 @@ class JaxRunner:
             regularizer_weight=REGULARIZER_WEIGHT,
             weights=np.ones(args.classes, np.float32),
         )
-        mesh = occ_train.make_mesh(jax.devices()[:1])
+        mesh = parallel.make_mesh(jax.devices()[:1])
         train_fn, eval_fn = occ_train.compile_steps(mesh, step, occ_train.make_eval_step(model_def))
-        self.state = occ_train.put_replicated(mesh, occ_train.init_state(params, stats, tx))
-        self.rng = occ_train.put_replicated(mesh, jax.random.key(1))
-        self.batch = occ_train.put_batch(mesh, {"points": pts, "mask": mask, "labels": labels})
-        self.eval_batch = occ_train.put_batch(mesh, {"points": pts, "mask": mask})
+        self.state = parallel.put_replicated(mesh, occ_train.init_state(params, stats, tx))
+        self.rng = parallel.put_replicated(mesh, jax.random.key(1))
+        self.batch = parallel.put_batch(mesh, {"points": pts, "mask": mask, "labels": labels})
+        self.eval_batch = parallel.put_batch(mesh, {"points": pts, "mask": mask})
         self._compile(train_fn, eval_fn)
         self.jax = jax
         self.device = str(jax.devices()[0].device_kind)
@@ -507,51 +328,11 @@ class DgcnnRunner:
     infer = JaxRunner.infer
 
 
-class TorchRunner:
-    """The PyTorch twin's train step (Adam) and eval-mode forward on a fixed batch."""
-
-    def __init__(self, args, pts, labels, impl: str):
-        import torch
-
-        torch.manual_seed(0)
-        self.torch = torch
-        self.model = make_torch_pointnet(args.input_dim, args.classes, width=args.width, impl=impl)
-        self.num_params = torch_param_count(self.model)
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=LEARNING_RATE)
-        self.points = torch.from_numpy(pts)
-        self.labels = torch.from_numpy(labels.astype(np.int64))
-        self.gen = torch.Generator().manual_seed(1)
-        self.last_loss = float("nan")
-
-    def train(self, steps: int) -> None:
-        if steps == 0:
-            return
-        torch = self.torch
-        self.model.train()
-        for _ in range(steps):
-            self.opt.zero_grad(set_to_none=True)
-            logits, transform = self.model(torch_augment(self.points, self.gen))
-            loss = torch.nn.functional.cross_entropy(logits, self.labels)
-            loss = loss + torch_regularizer(transform)
-            loss.backward()
-            self.opt.step()
-        self.last_loss = float(loss.detach())
-
-    def infer(self, steps: int) -> None:
-        torch = self.torch
-        self.model.eval()
-        with torch.inference_mode():
-            for _ in range(steps):
-                logits, _ = self.model(self.points)
-                torch.softmax(logits, dim=-1)
-
-
 def time_input_pipeline(args, seconds: float = 2.0) -> dict[str, float]:
     """Samples/s of occjax.input_pipeline.train_batches over cached objects, placed on device."""
     import jax
 
-    from occjax import input_pipeline
-    from occjax import train as occ_train
+    from occjax import input_pipeline, parallel
 
     n = max(8 * args.batch, 256)
     rng = np.random.default_rng(0)
@@ -563,11 +344,11 @@ def time_input_pipeline(args, seconds: float = 2.0) -> dict[str, float]:
         frame_ids=np.array([f"{i:06d}" for i in range(n)]),
         index=np.zeros(n, np.int32),
     )
-    mesh = occ_train.make_mesh(jax.devices()[:1])
+    mesh = parallel.make_mesh(jax.devices()[:1])
     samples, epoch, t0 = 0, 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         for batch in input_pipeline.train_batches(objects, args.batch, seed=0, epoch=epoch):
-            jax.block_until_ready(occ_train.put_batch(mesh, batch))
+            jax.block_until_ready(parallel.put_batch(mesh, batch))
             samples += args.batch
         epoch += 1
     return {"pipeline_samples_per_s": samples / (time.perf_counter() - t0)}
