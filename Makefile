@@ -55,6 +55,18 @@ sweep-ablation: $(STAMP)
 	  --models $(ABLATION_MODELS) \
 	  $(if $(wildcard $(KITTI_EVAL)/training/label_2),--eval-kitti $(KITTI_EVAL)) $(ARGS)
 
+# The part of the ablation measured on the 2-core CPU (experiments/README.md, about 75 min):
+# 7 classes, PointNet x every input mode x 3 seeds, DGCNN x raw, occ x seeds 0 1.
+ABLATION_EVAL = $(if $(wildcard $(KITTI_EVAL)/training/label_2),--eval-kitti $(KITTI_EVAL))
+.PHONY: sweep-ablation-cpu
+sweep-ablation-cpu: $(STAMP)
+	$(RUN_ENV) $(PY) -m occjax.sweep --name ablation --classes 7 --inputs $(ABLATION_INPUTS) \
+	  --models pointnet $(ABLATION_EVAL) $(ARGS)
+	$(RUN_ENV) $(PY) -m occjax.sweep --name ablation --classes 7 --inputs raw,occ \
+	  --models dgcnn --seeds 0 1 $(ABLATION_EVAL) $(ARGS)
+	$(RUN_ENV) $(PY) -m occjax.sweep --name ablation --classes 7 --inputs $(ABLATION_INPUTS) \
+	  --models pointnet,dgcnn --summary-only $(ABLATION_EVAL)
+
 bench: $(STAMP)
 	$(PY) -m occjax.bench occlusion $(ARGS)
 
