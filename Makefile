@@ -31,8 +31,11 @@ install-bench: $(STAMP)
 	  echo "torch CPU build not available here; installing torch from PyPI"; \
 	  $(PY) -m pip install --quiet "torch>=2.4"; }
 
+# Two pytest workers (pytest-xdist), a test file per worker at a time: most of the suite's time
+# is XLA compilation, which runs on one core per process. TEST_WORKERS=0 runs in this process.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
 
 lint: $(STAMP)
 	$(PY) -m ruff check occjax configs tests

@@ -93,6 +93,9 @@ def get_base(num_classes: int, input_mode: str, arg: str = "") -> ml_collections
     c.model.dropout_rate = 0.3
     c.model.regularizer_weight = 0.001  # feature-transform orthogonality loss weight
     c.model.k = 20  # dgcnn only: neighbours of each point
+    # pointnet only: shared-MLP matmul operands 'float32' | 'bfloat16' (f32 accumulation; a
+    # throughput trial: CPUs without native bf16 may be slower, see occjax.models.pointnet)
+    c.model.matmul_dtype = "float32"
 
     # --- training -----------------------------------------------------------------------------
     c.train = ml_collections.ConfigDict()

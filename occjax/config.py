@@ -279,7 +279,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     """Checks every field's type and range before any work starts; ConfigError naming the key,
     the value and what is allowed. Fields a config does not have are not checked."""
     from occjax.input_pipeline import INPUT_MODES
-    from occjax.models import MODELS
+    from occjax.models import MODELS, check_matmul_dtype_field
 
     if "input" in config and config.input not in INPUT_MODES:
         raise ConfigError(f"input={config.input!r}: must be one of {', '.join(INPUT_MODES)}")
@@ -289,6 +289,9 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     name = _lookup(config, "model.name")
     if name is not _MISSING and name not in MODELS:
         raise ConfigError(f"model.name={name!r}: must be one of {', '.join(MODELS)}")
+    if isinstance(_lookup(config, "model"), ml_collections.ConfigDict):
+        # one of occjax.models.MATMUL_DTYPES, and 'float32' for a model without the option
+        check_matmul_dtype_field(config.model)
     for key, allowed in CHOICES:
         value = _lookup(config, key)
         if value is not _MISSING and value not in allowed:

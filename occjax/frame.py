@@ -5,9 +5,9 @@ benchmark all go through these two functions, with the same capacity policy:
 
 * :func:`occlude_frame`: pad the scan and the boxes, fit the ground (``occjax.ground``) and run
   the three occlusion stages (``occjax.occlusion``: ``candidate_rays`` -> ``ray_pool`` ->
-  ``occluded_points``) with capacities read off the frame between the stages and rounded up to
-  short fixed ladders (see "Capacity policy" below), so a whole dataset compiles a handful of
-  programs;
+  ``occluded_points``, the last as :func:`chunk_rays` -> ``pack_objects``) with capacities read
+  off the frame between the stages and rounded up to short fixed ladders (see "Capacity policy"
+  below), so a whole dataset compiles a handful of programs;
 * :func:`process_frame`: ``occlude_frame`` of a loaded ``Frame`` and, per object, one fixed
   sample of ``num_points`` points for every input mode (:data:`SAMPLE_MODES`); these arrays are
   what the preprocessing cache stores and training reads.
@@ -26,12 +26,15 @@ key); object i samples with ``fold_in(objects key, i)`` (``box_fill`` draws its 
 with ``fold_in(that, 1)``), so an object's sample does not depend on the other boxes.
 
 Capacity policy (every compiled shape of a run comes from these few numbers; the counts and
-points are always those of ``occjax.occlude_scan`` with the bounds ``settings.occlusion``):
+points are always those of ``occjax.occlude_scan`` of each group of boxes with the bounds
+``settings.occlusion``):
 
 * the scan is padded to a multiple of :data:`SCAN_BUCKET` points (KITTI and the synthetic
-  scenes: 131072), the boxes to :data:`MIN_BOXES` (16) rows, or the next power of two beyond;
-* the scan-level pool of candidate rays (``ray_pool``) gets the smallest rung of
-  :data:`POOL_LADDER` holding the frame's candidates (at most the bound ``max_pool_rays``);
+  scenes: 131072); the boxes go through the scan-level stages in groups of :data:`BOX_GROUP`
+  (16) rows, zero-padded and masked (a frame of 17-32 boxes: two groups), so those stages have
+  one box count whatever the frame holds;
+* each group's pool of candidate rays (``ray_pool``) gets the smallest rung of
+  :data:`POOL_LADDER` holding the group's candidates (at most the bound ``max_pool_rays``);
 * the object stage (``occluded_points``, then the samples) runs per *chunk* of boxes with equal
   capacities: each box gets the smallest rung of :data:`OBJECT_LADDER` holding its own need
   (occluded points after the per-ray cap, and 4 x its rays: ``max_rays_per_object`` is a quarter
@@ -42,8 +45,11 @@ points are always those of ``occjax.occlude_scan`` with the bounds ``settings.oc
   drops, counted in ``n_overflow``).
 
 A run therefore compiles one ground program, one candidate program, a program of ``ray_pool`` per
-pool rung and of ``occluded_points`` per (pool rung, object rung) pair that occurs, and one
-sampling program per object rung (``python -m occjax.bench preprocess`` counts them). The stage
+pool rung, and one packing (``pack_objects``) and one sampling program per object rung (``python -m
+occjax.bench preprocess`` counts them): between the pool and the packing, each chunk's rays are
+compacted on the host (:func:`chunk_rays`, NumPy), so no program depends on both the pool's and the
+object's capacities. Each group is one ``occlude_scan`` call with smaller capacities: where a frame
+has more than BOX_GROUP boxes, each group has its own pool (of ``max_pool_rays``). The stage
 configs are cut to the fields each stage reads, so settings that differ only in another stage's
 bounds share the compiled programs.
 """
@@ -66,10 +72,12 @@ from occjax.ground import fit as fit_ground_model
 from occjax.occlusion import (
     SOURCE_OBSTACLE,
     SOURCE_SELF,
+    BoxRays,
     OccludedObject,
     OcclusionConfig,
+    RayPool,
     candidate_rays,
-    occluded_points,
+    pack_objects,
     ray_pool,
 )
 from occjax.sampling import sample_masked
@@ -82,7 +90,7 @@ SAMPLE_MODES = ("raw", "occ", "occ_self", "occ_obstacle", "box_fill")
 # of one rung (its cost grows with rows x slots, so only the boxes that need them get big
 # capacities).
 SCAN_BUCKET = 65536  # scans are padded to a multiple of this many points (KITTI: 131072)
-MIN_BOXES = 16  # boxes are padded to a power of two >= this (KITTI frames: nearly always 16)
+BOX_GROUP = 16  # boxes go through the scan-level stages in groups of this many (padded) rows
 POOL_LADDER = (4096, 32768)  # candidate rays of the scan (max_pool_rays), then the bound
 OBJECT_LADDER = (2048, 32768, 262144)  # occluded points per box (rays per box: 1/4), then bounds
 CHUNK_BOXES = (8, 2, 1)  # boxes per object-stage call at each rung of OBJECT_LADDER
@@ -180,8 +188,8 @@ def ladder_size(need: int, ladder: tuple[int, ...], bound: int) -> int:
 
 
 def padded_box_count(m: int) -> int:
-    """Boxes of a frame are padded (masked) to a power of two >= MIN_BOXES."""
-    return max(MIN_BOXES, 1 << max(int(m) - 1, 0).bit_length())
+    """Rows of a frame's padded boxes: BOX_GROUP per group of :func:`box_groups`."""
+    return BOX_GROUP * len(box_groups(m))
 
 
 def pool_capacities(bounds: OcclusionConfig, n_candidates: int) -> OcclusionConfig:
@@ -276,21 +284,46 @@ def _ground(scan_xyz, scan_mask, key, *, ground_config, ground_method):
     )
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def _chunk_objects(pool, rows, *, config):
-    """``occluded_points`` of the pool's rows ``rows`` (c,) (the rays are shared)."""
-    sub = pool._replace(
-        **{
-            name: jnp.take(getattr(pool, name), rows, axis=0)
-            for name in ("inside", "near", "first", "last", "n_lost", "n_rays", "n_steps")
-        }
+def chunk_rays(pool: RayPool, rows: np.ndarray, n_ray_slots: int) -> BoxRays:
+    """``occjax.occlusion.box_rays`` of the pool's rows ``rows`` (c,), computed on the host.
+
+    The same compaction as the jitted ``box_rays`` (the first ``n_ray_slots`` rays of each box
+    in pool order, the same float32 values), in NumPy: it is a few milliseconds of indexing,
+    and as a compiled program it would need one per (pool rung, object rung) pair. ``pool``:
+    a RayPool on the host (``jax.device_get``). Returns host arrays.
+    """
+    rows = np.asarray(rows)
+    inside, near = np.asarray(pool.inside)[rows], np.asarray(pool.near)[rows]
+    first, last = np.asarray(pool.first)[rows], np.asarray(pool.last)[rows]
+    has_steps = first <= last
+    flags = inside | has_steps
+    count = np.where(has_steps, last - first + np.float32(1.0), np.float32(0.0))
+    out = np.zeros((len(rows), int(n_ray_slots), 8), np.float32)
+    table = np.asarray(pool.rays, np.float32)
+    for i in range(len(rows)):
+        idx = np.flatnonzero(flags[i])[:n_ray_slots]
+        k = len(idx)
+        out[i, :k, :4] = table[idx]
+        out[i, :k, 4] = first[i, idx]
+        out[i, :k, 5] = count[i, idx]
+        out[i, :k, 6] = inside[i, idx]
+        out[i, :k, 7] = near[i, idx]
+    return BoxRays(
+        rays=out,
+        n_cand=flags.sum(axis=1).astype(np.int32),
+        n_lost=np.asarray(pool.n_lost, np.int32)[rows],
     )
-    return occluded_points(sub, config)
 
 
 def frame_key(seed: int, frame_id: str) -> jax.Array:
     """The frame's PRNG key: ``fold_in(key(seed), int(frame_id))``."""
     return jax.random.fold_in(jax.random.key(int(seed)), int(frame_id))
+
+
+def box_groups(m: int) -> list[tuple[int, int]]:
+    """(start, stop) of the groups of at most BOX_GROUP boxes the stages run on (one group,
+    ``(0, 0)``, for a frame without boxes)."""
+    return [(g, min(g + BOX_GROUP, m)) for g in range(0, max(int(m), 1), BOX_GROUP)]
 
 
 def occlude_frame(
@@ -304,13 +337,13 @@ def occlude_frame(
       settings: ground and occlusion settings (``occlusion`` holds the capacity bounds).
       key: the frame key (:func:`frame_key`); its first split seeds the RANSAC plane ground.
     Returns:
-      FrameOcclusion. The counts and points are those of ``occjax.occlude_scan`` with
+      FrameOcclusion. The counts and points of each group of BOX_GROUP boxes (boxes
+      ``[16 g, 16 g + 16)``) are those of ``occjax.occlude_scan`` of that group with
       ``settings.occlusion``; only the number of masked slots differs.
     """
     boxes = np.asarray(boxes, np.float32).reshape(-1, 7)
     m = len(boxes)
     scan = pad_scan(points, SCAN_BUCKET)
-    padded, box_mask = pad_boxes(boxes, padded_box_count(m))
     bounds = settings.occlusion
     ground = _ground(
         scan.points,
@@ -319,31 +352,44 @@ def occlude_frame(
         ground_config=settings.ground,
         ground_method=settings.ground_method,
     )
-    cand = candidate_rays(scan.points, scan.mask, padded, box_mask, _candidate_config(bounds))
-    pool_config = pool_capacities(bounds, int(jax.device_get(cand.n_candidates)))
-    pool = ray_pool(
-        scan.points, scan.mask, padded, box_mask, ground, cand, _pool_config(pool_config)
-    )
-    n_rays, n_steps = (np.asarray(v)[:m] for v in jax.device_get((pool.n_rays, pool.n_steps)))
-    chunks = tuple(
-        ObjectChunk(
-            rows,
-            count,
-            dataclasses.replace(
-                pool_config, max_rays_per_object=rays, max_occluded_per_object=occluded
-            ),
-            _chunk_objects(pool, rows, config=_object_config(bounds, rays, occluded)),
+    chunks, pool_rays = [], []
+    for start, stop in box_groups(m):
+        # every group has BOX_GROUP rows, so the scan-level stages compile once per pool rung
+        group, group_mask = pad_boxes(boxes[start:stop], BOX_GROUP)
+        cand = candidate_rays(
+            scan.points, scan.mask, group, group_mask, _candidate_config(bounds)
         )
-        for rows, count, rays, occluded in object_chunks(bounds, n_rays, n_steps)
-    )
+        pool_config = pool_capacities(bounds, int(jax.device_get(cand.n_candidates)))
+        pool_rays.append(pool_config.max_pool_rays)
+        pool = ray_pool(
+            scan.points, scan.mask, group, group_mask, ground, cand, _pool_config(pool_config)
+        )
+        host = jax.device_get(pool)
+        n_rays, n_steps = host.n_rays[: stop - start], host.n_steps[: stop - start]
+        for rows, count, rays, occluded in object_chunks(bounds, n_rays, n_steps):
+            objects = pack_objects(
+                chunk_rays(host, rows, rays), config=_object_config(bounds, rays, occluded)
+            )
+            chunks.append(
+                ObjectChunk(
+                    rows + np.int32(start),
+                    count,
+                    dataclasses.replace(
+                        pool_config, max_rays_per_object=rays, max_occluded_per_object=occluded
+                    ),
+                    objects,
+                )
+            )
     capacities = dataclasses.replace(
-        pool_config,
+        bounds,
+        max_pool_rays=max(pool_rays),
         max_rays_per_object=max((c.capacities.max_rays_per_object for c in chunks), default=1),
         max_occluded_per_object=max(
             (c.capacities.max_occluded_per_object for c in chunks), default=1
         ),
     )
-    return FrameOcclusion(ground, chunks, padded, box_mask, m, capacities)
+    padded, box_mask = pad_boxes(boxes, padded_box_count(m))
+    return FrameOcclusion(ground, tuple(chunks), padded, box_mask, m, capacities)
 
 
 def _uniform_in_boxes(key, boxes, shape):

@@ -43,11 +43,12 @@ How it is computed (never by marching whole rays):
    ``max_occluded_per_object`` slots per box.
 
 These are three public, jitted stages: ``candidate_rays`` (1), ``ray_pool`` (2-3, its ``RayPool``
-also holds each box's needs) and ``occluded_points`` (4); ``occlude_scan`` is the three in one
-pure fixed-shape function. Fixed capacities cost the same whatever a scan holds, so the
-host-side ``occjax.frame.occlude_frame`` (what training, inspection and the benchmark run)
-reads the needs between the stages and runs each with capacities cut to the scan on a short
-ladder of sizes (same counts and points, fewer masked slots).
+also holds each box's needs) and ``occluded_points`` (4; in two halves, ``box_rays`` then
+``pack_objects``, so that the packing's program does not depend on the pool's size);
+``occlude_scan`` is the three in one pure fixed-shape function. Fixed capacities cost the same
+whatever a scan holds, so the host-side ``occjax.frame.occlude_frame`` (what training, inspection
+and the benchmark run) reads the needs between the stages and runs each with capacities cut to the
+scan on a short ladder of sizes (same counts and points, fewer masked slots).
 
 Fixed capacities never truncate silently: rays that do not fit the pool or a box's ray capacity,
 steps of one ray beyond ``max_steps_per_ray`` and occluded points beyond the per-object capacity
@@ -316,17 +317,27 @@ def _rows(table, idx):
     return flat[idx + base]
 
 
-def _objects(pool: RayPool, config: OcclusionConfig) -> OccludedObject:
-    """Every box's OccludedObject from its rows of the pool (leading axis n_boxes; see the layout in
-    the module docstring). Written for the whole batch of boxes at once rather than vmapped:
-    XLA:CPU runs the flat forms of the scans and gathers here several times faster."""
-    n_ray_slots, max_steps = config.max_rays_per_object, config.max_steps_per_ray
-    n_occ_slots = config.max_occluded_per_object
+class BoxRays(NamedTuple):
+    """Each box's rays, compacted from the pool (the first half of stage 3).
+
+    rays: (M, R, 8) f32 per ray slot: P (x, y, z), ``s / |OP|``, first in-box step, in-box step
+      count, P in the box (1/0), P in the grown box (1/0); zeros past ``n_cand``.
+    n_cand: (M,) int32 the box's candidate rays in the pool (slots: ``min(n_cand, R)``).
+    n_lost: (M,) int32 the box's rays lost before the pool (``RayPool.n_lost``).
+    """
+
+    rays: jax.Array
+    n_cand: jax.Array
+    n_lost: jax.Array
+
+
+def _box_rays(pool: RayPool, n_ray_slots: int) -> BoxRays:
+    """The first ``n_ray_slots`` rays of each box (P in the box, or some step in it), in pool
+    order. Written for the whole batch of boxes at once rather than vmapped: XLA:CPU runs the
+    flat forms of the scans and gathers here several times faster."""
     n_boxes, pool_size = pool.inside.shape
     f32, i32 = jnp.float32, jnp.int32
     rows = jnp.arange(n_boxes, dtype=i32)[:, None]
-
-    # the box's rays (P in the box, or some step in it), first n_ray_slots of them in pool order
     has_steps = pool.first <= pool.last
     flags = pool.inside | has_steps
     rank = cumsum(flags.astype(i32), axis=1) - 1  # (n_boxes, pool_size)
@@ -349,7 +360,27 @@ def _objects(pool: RayPool, config: OcclusionConfig) -> OccludedObject:
     rays = jnp.concatenate(
         [pool.rays[idx], _rows(per_box, idx)], axis=-1
     )  # (n_boxes, n_ray_slots, 8)
-    rays = materialize(jnp.where(ray_ok[..., None], rays, 0.0), n_cand[0])
+    rays = jnp.where(ray_ok[..., None], rays, 0.0)
+    return BoxRays(rays=rays, n_cand=n_cand.astype(i32), n_lost=pool.n_lost)
+
+
+def _objects(pool: RayPool, config: OcclusionConfig) -> OccludedObject:
+    """Every box's OccludedObject from its rows of the pool (leading axis n_boxes; see the layout
+    in the module docstring)."""
+    return _pack(_box_rays(pool, config.max_rays_per_object), config)
+
+
+def _pack(box: BoxRays, config: OcclusionConfig) -> OccludedObject:
+    """Every box's OccludedObject from its compacted rays (the second half of stage 3; it reads
+    ``max_rays_per_object`` off ``box.rays``, and ``max_steps_per_ray`` and
+    ``max_occluded_per_object`` off ``config``)."""
+    max_steps, n_occ_slots = config.max_steps_per_ray, config.max_occluded_per_object
+    n_boxes, n_ray_slots = box.rays.shape[:2]
+    f32, i32 = jnp.float32, jnp.int32
+    rows = jnp.arange(n_boxes, dtype=i32)[:, None]
+    n_cand = box.n_cand
+    ray_ok = jnp.arange(n_ray_slots, dtype=i32)[None] < n_cand[:, None]
+    rays = materialize(box.rays, n_cand[0])
     meas = (rays[..., 6] > 0) & ray_ok  # P in the box: a measured point
     self_ray = (rays[..., 7] > 0) & ray_ok  # P in the grown box: its occluded points are self
     count = rays[..., 5].astype(i32)
@@ -387,7 +418,7 @@ def _objects(pool: RayPool, config: OcclusionConfig) -> OccludedObject:
     )  # of each ray's points, those within the capacity
     n_self = jnp.sum(jnp.where(self_ray, in_cap, 0), axis=1)
     n_obstacle = jnp.sum(jnp.where(self_ray, 0, in_cap), axis=1)
-    dropped_rays = jnp.maximum(n_cand - n_ray_slots, 0) + pool.n_lost
+    dropped_rays = jnp.maximum(n_cand - n_ray_slots, 0) + box.n_lost
     dropped_steps = jnp.sum(count - kept, axis=1)
     dropped_points = jnp.maximum(total - n_occ_slots, 0)
     o = jnp.concatenate(
@@ -406,7 +437,7 @@ def _objects(pool: RayPool, config: OcclusionConfig) -> OccludedObject:
         n_dropped_rays=dropped_rays.astype(i32),
         n_dropped_steps=dropped_steps.astype(i32),
         n_dropped_points=dropped_points.astype(i32),
-        n_rays=(n_cand + pool.n_lost).astype(i32),
+        n_rays=(n_cand + box.n_lost).astype(i32),
     )
 
 
@@ -442,6 +473,21 @@ def ray_pool(
     same inputs). The pool's ``n_rays`` and ``n_steps`` are the per-object capacities
     ``occluded_points`` needs."""
     return _ray_pool(scan_xyz, scan_mask, boxes, box_mask, ground, candidates, config)
+
+
+@functools.partial(jax.jit, static_argnames=("n_ray_slots",))
+def box_rays(pool: RayPool, n_ray_slots: int) -> BoxRays:
+    """First half of stage 3: each box's first ``n_ray_slots`` rays of the pool, compacted
+    (``pack_objects`` turns them into points; the two make ``occluded_points``)."""
+    return _box_rays(pool, n_ray_slots)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def pack_objects(box: BoxRays, config: OcclusionConfig = OcclusionConfig()) -> OccludedObject:
+    """Second half of stage 3: every box's measured and occluded points from its compacted rays
+    (``box_rays``), ``R + max_occluded_per_object`` slots with ``R = box.rays.shape[1]``. Its
+    program depends on the per-object capacities only, not on the pool's size."""
+    return _pack(box, config)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))

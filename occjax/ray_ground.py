@@ -148,10 +148,11 @@ def pool_stops(ground, px, py, pz, dist, first, last, ok, config: OcclusionConfi
     r_end = pieces.knots[start + window]  # ranges the window covers: [.., r_end)
     beyond = ok & (first <= last) & (rho * (dist + last * step) >= r_end) & jnp.isinf(k_win)
     long_any = any_rows(beyond)
+    long_rank = cumsum(long_any.astype(jnp.int32))  # once, not in each branch below
 
     def solve_long(size):  # the first `size` long rays get all pieces
         def solve(k_win):
-            idx, long_ok, _ = first_true(long_any, size)
+            idx, long_ok, _ = first_true(long_any, size, counts=long_rank)
             k_long = first_below_full(ground, px[idx], py[idx], pz[idx], dist[idx], step)
             return k_win.at[jnp.where(long_ok, idx, first.shape[1])].set(k_long, mode="drop")
 
@@ -159,8 +160,8 @@ def pool_stops(ground, px, py, pz, dist, first, last, ok, config: OcclusionConfi
 
     # few rays are long (far occluders): solve them at the smallest size that holds them all
     sizes = sorted({min(s, long_cap) for s in (64, 512)} | {long_cap})
-    n_long = jnp.sum(long_any.astype(jnp.int32))
+    n_long = long_rank[-1]
     branch = jnp.searchsorted(jnp.asarray(sizes[:-1], jnp.int32), n_long, side="left")
     k = jax.lax.switch(branch, [solve_long(s) for s in sizes], k_win)
-    unresolved = long_any & (cumsum(long_any.astype(jnp.int32)) > long_cap)
+    unresolved = long_any & (long_rank > long_cap)
     return last_valid_step(k, dist, config), beyond & unresolved[None, :]

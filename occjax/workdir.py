@@ -48,6 +48,11 @@ def read_metrics(path: Path, up_to_epoch: int) -> list[dict]:
     return [x for x in lines if isinstance(x, dict) and x.get("epoch", 1 << 30) <= up_to_epoch]
 
 
+# Config fields added after runs were made, with the value that reproduces those runs: a
+# config.json without one resumes as if it held that value.
+ADDED_FIELDS = {"model.matmul_dtype": "float32"}
+
+
 def check_workdir_config(workdir: Path, config_json: dict) -> None:
     """Raises ValueError when ``workdir/config.json`` holds another config (except
     ``train.epochs``, which may change to extend a run)."""
@@ -56,8 +61,14 @@ def check_workdir_config(workdir: Path, config_json: dict) -> None:
         return
     old = config_lib.upgrade_legacy(json.loads(path.read_text()))
     a, b = json.loads(json.dumps(old)), json.loads(json.dumps(config_json))  # deep copies
-    a.get("train", {}).pop("epochs", None)
-    b.get("train", {}).pop("epochs", None)
+    for config in (a, b):
+        config.get("train", {}).pop("epochs", None)
+        for dotted, value in ADDED_FIELDS.items():  # a field added later: its neutral default
+            *parents, name = dotted.split(".")
+            node = config
+            for parent in parents:
+                node = node.setdefault(parent, {})
+            node.setdefault(name, value)
     if a != b:
         diff = sorted(_diff_keys(a, b))
         raise ValueError(

@@ -13,8 +13,8 @@ import jax.numpy as jnp
 def cumsum(x, axis: int = -1, block: int = 16):
     """Inclusive cumulative sum of int32 ``x`` along ``axis`` (XLA:CPU's cumsum is slow).
 
-    Two levels: a short unrolled running sum inside blocks of ``block`` entries, then an
-    associative scan over the block totals. Several rows are summed as one flat row (XLA:CPU
+    A short unrolled running sum inside blocks of ``block`` entries, then the same over the
+    block totals, recursively. Several rows are summed as one flat row (XLA:CPU
     scans a batch of rows ~2x slower) and each row's start subtracted, exact as long as the
     total of all rows fits in int32. Same result as ``jnp.cumsum``.
     """
@@ -39,7 +39,9 @@ def _cumsum_1d(x, block: int):
         cols.append(cols[-1] + y[..., i])
     inner = jnp.stack(cols, axis=-1)
     tot = inner[..., -1]
-    outer = jax.lax.associative_scan(jnp.add, tot, axis=tot.ndim - 1) - tot
+    # the block totals are summed the same way, recursively: log_block(n) levels of a few
+    # fusions each, where an associative scan has log_2(n / block) levels (compile time)
+    outer = (_cumsum_1d(tot, block) if tot.shape[-1] > 1 else tot) - tot
     return (inner + outer[..., None]).reshape(*x.shape[:-1], n + pad)[..., :n]
 
 

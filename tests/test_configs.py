@@ -7,6 +7,7 @@ import dataclasses
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -29,6 +30,7 @@ def test_config_loads_round_trips_and_maps_onto_dataclasses(name, arg):
     assert cfg.config_name == name and cfg.config_arg == arg
     n, mode = int(name[5]), name.split("_", 1)[1]
     assert cfg.data.num_classes == n and cfg.input == mode
+    assert cfg.model.matmul_dtype == "float32"  # the f32 model unless asked otherwise
     config_lib.validate_config(cfg)
     data = config_lib.to_json_dict(cfg)
     text = json.dumps(data)
@@ -137,6 +139,8 @@ def test_one_input_field_and_derived_keys_are_refused():
     ("train.augment.scale_min=1.5", "scale_min=1.5 exceeds"),
     ("data.source='nas'", "data.source='nas'"),
     ("model.name='resnet'", "model.name='resnet'"),
+    ("model.matmul_dtype='float16'", "model.matmul_dtype='float16': must be one of float32, "
+                                     "bfloat16"),
 ])
 def test_bad_numbers_are_refused_before_any_work(override, message):
     cfg = config_lib.load_config("kitti7_occ", [override])
@@ -154,3 +158,71 @@ def test_train_cli_exits_2_fast_on_a_bad_config(tmp_path):
     assert proc.returncode == 2 and "train.batch_size=0" in proc.stderr
     assert "Traceback" not in proc.stderr and time.perf_counter() - t0 < 30
     assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_matmul_dtype_is_pointnet_only():
+    """model.matmul_dtype='bfloat16' is PointNet's; DGCNN with it is a ConfigError naming the
+    field (from validate_config and from make_model)."""
+    import jax
+
+    from occjax.models import make_model
+
+    cfg = config_lib.load_config("kitti7_occ:small", ["model.matmul_dtype=bfloat16"])
+    assert cfg.model.matmul_dtype == "bfloat16"
+    config_lib.validate_config(cfg)
+    cfg = config_lib.load_config("kitti7_occ:small", ["model.name=dgcnn",
+                                                      "model.matmul_dtype=bfloat16"])
+    with pytest.raises(config_lib.ConfigError, match="model.matmul_dtype='bfloat16'.*dgcnn"):
+        config_lib.validate_config(cfg)
+    with pytest.raises(config_lib.ConfigError, match="model.matmul_dtype"):
+        make_model(cfg.model, input_dim=4, num_classes=7, global_dim=0, key=jax.random.key(0))
+    with pytest.raises(config_lib.ConfigError, match="model.matmul_dtype is a str"):
+        config_lib.load_config("kitti7_occ", ["model.matmul_dtype=16"])
+
+
+def test_bfloat16_config_builds_and_trains_one_step():
+    """A config with model.matmul_dtype='bfloat16' builds through occjax.train and takes one
+    train step (width 0.125, batch 4, 64 points): finite loss, f32 parameters that moved."""
+    import jax
+    import numpy as np
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from train_helpers import shapes_dataset
+
+    from occjax import input_pipeline, parallel, train
+
+    cfg = config_lib.load_config("kitti7_occ:small", ["model.matmul_dtype=bfloat16"])
+    config_lib.validate_config(cfg)
+    assert (cfg.model.width, cfg.sampling.num_points) == (0.125, 64)
+    model_def, params, stats = train.build_model(cfg, jax.random.key(0))
+    assert model_def.train_graph is not None
+    tx, _ = train.make_optimizer(cfg.train)
+    step = jax.jit(train.make_train_step(
+        model_def, tx, augment=input_pipeline.AugmentConfig(**cfg.train.augment.to_dict()),
+        regularizer_weight=float(cfg.model.regularizer_weight), weights=np.ones(7, np.float32)))
+    mesh = parallel.make_mesh(jax.devices()[:1])
+    state = parallel.put_replicated(mesh, train.init_state(params, stats, tx))
+    objs = shapes_dataset(4, 64, 0)
+    batch = {"points": objs.points, "mask": objs.mask, "labels": objs.labels}
+    new, out = step(state, parallel.put_batch(mesh, batch), jax.random.key(1))
+    assert np.isfinite(float(out["loss"])) and int(out["count"]) == 4
+    leaves = jax.tree.leaves(new.params)
+    assert {x.dtype for x in leaves} == {np.dtype("float32")}
+    assert any(not np.array_equal(a, b)
+               for a, b in zip(jax.tree.leaves(params), leaves, strict=True))
+
+
+def test_workdir_made_before_a_field_was_added_resumes(tmp_path):
+    """A run's config.json from before ``model.matmul_dtype`` existed resumes with the same
+    config (the field's neutral default), and not with another value of it."""
+    from occjax.workdir import check_workdir_config
+
+    current = json.loads(config_lib.load_config("kitti7_occ").to_json())
+    old = json.loads(json.dumps(current))
+    del old["model"]["matmul_dtype"]
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    check_workdir_config(tmp_path, current)  # no error
+    other = json.loads(json.dumps(current))
+    other["model"]["matmul_dtype"] = "bfloat16"
+    with pytest.raises(ValueError, match="differs at model.matmul_dtype"):
+        check_workdir_config(tmp_path, other)

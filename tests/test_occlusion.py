@@ -23,10 +23,12 @@ import pytest
 
 from occjax import reference
 from occjax.data.boxes import labels_to_boxes, points_in_boxes
-from occjax.data.dataset import pad_scan
+from occjax.data.dataset import pad_boxes, pad_scan
 from occjax.data.kitti import load_frame
 from occjax.frame import (
     FrameSettings,
+    box_groups,
+    chunk_rays,
     frame_key,
     object_capacities,
     object_chunks,
@@ -38,9 +40,14 @@ from occjax.ground import PlaneGround, ground_height
 from occjax.occlusion import (
     SOURCE_OBSTACLE,
     SOURCE_SELF,
+    BoxRays,
     OcclusionConfig,
+    box_rays,
+    candidate_rays,
     occlude_object,
     occlude_scan,
+    occluded_points,
+    ray_pool,
     ray_stops,
 )
 from occjax.sampling import sample_points
@@ -58,6 +65,16 @@ np_ground = reference.ground_height
 def march(points, boxes, ground, self_margin=0.2):
     return reference.march(points, boxes, ground,
                            dataclasses.replace(CFG, self_margin=self_margin))
+
+
+def fixed_scan(frame, boxes, ground, config=CFG):
+    """``occlude_scan`` of a real frame with the fixed capacities of ``config``, the boxes padded
+    to 16 masked rows (one compiled shape for every frame and box count; a masked box changes
+    nothing), the outputs cut to the real boxes (host arrays)."""
+    scan = pad_scan(frame.points)
+    padded, box_mask = pad_boxes(boxes, 16)
+    out = jax.device_get(occlude_scan(scan.points, scan.mask, padded, box_mask, ground, config))
+    return jax.tree_util.tree_map(lambda v: v[: len(boxes)], out)
 
 
 def occluded_block(out, m=None):
@@ -180,8 +197,7 @@ def test_ladder_capacities_equal_fixed_capacities(real):
     capacities of occlude_scan give the same counts and the same occluded points."""
     slots = []
     for frame, boxes, ground, res, _, _ in real.values():
-        scan = pad_scan(frame.points)
-        fixed = jax.device_get(occlude_scan(scan.points, scan.mask, boxes, None, ground, CFG))
+        fixed = fixed_scan(frame, boxes, ground)
         m = len(boxes)
         assert res.points.shape[1] <= fixed.points.shape[1]
         slots.append(res.points.shape[1] < fixed.points.shape[1])
@@ -196,14 +212,65 @@ def test_ladder_capacities_equal_fixed_capacities(real):
     assert any(slots)  # the point of sizing (frame 16's near truck needs the full capacity)
 
 
+def test_frames_of_many_boxes_run_in_groups(real):
+    """Beyond BOX_GROUP (16) boxes the scan-level stages run on groups of 16 boxes, each group
+    exactly ``occlude_scan`` of its own boxes: frame 10's 9 boxes and copies of them turned
+    about the sensor, 23 boxes in groups of 16 and 7."""
+    frame, boxes, _, _, _, _ = real["000010"]
+    copies = []
+    for angle in (0.6, -0.6):
+        c, s = np.cos(angle), np.sin(angle)
+        turned = boxes.copy()
+        turned[:, 0] = c * boxes[:, 0] - s * boxes[:, 1]
+        turned[:, 1] = s * boxes[:, 0] + c * boxes[:, 1]
+        turned[:, 6] += angle
+        copies.append(turned)
+    many = np.concatenate([boxes, *copies]).astype(np.float32)[:23]
+    occ = occlude_frame(frame.points, many, SETTINGS, frame_key(0, "000010"))
+    res = jax.device_get(occ.objects)
+    assert res.n_measured.shape == (32,) and occ.box_mask.shape == (32,)
+    assert box_groups(len(many)) == [(0, 16), (16, 23)]
+    for start, stop in box_groups(len(many)):
+        fixed = fixed_scan(frame, many[start:stop], occ.ground)
+        for name in ("n_measured", "n_obstacle", "n_self", "n_overflow", "n_rays"):
+            np.testing.assert_array_equal(getattr(res, name)[start:stop], getattr(fixed, name),
+                                          name)
+        for i in range(stop - start):
+            q_group, s_group = occluded_block(res, start + i)
+            q_fixed, s_fixed = occluded_block(fixed, i)
+            np.testing.assert_allclose(q_group, q_fixed, atol=1e-5)
+            np.testing.assert_array_equal(s_group, s_fixed)
+    assert res.n_measured[16:23].sum() > 100 and (res.n_obstacle + res.n_self)[16:23].sum() > 100
+    assert not np.asarray(res.mask[23:]).any()
+
+
+def test_host_ray_compaction_equals_box_rays(real):
+    """occlude_frame compacts each chunk's rays on the host (chunk_rays); the jitted box_rays of
+    occlude_scan gives the same arrays, also where a box has more rays than slots."""
+    frame, boxes, ground, _, _, _ = real["000010"]
+    scan = pad_scan(frame.points)
+    padded, box_mask = pad_boxes(boxes, 16)
+    cand = candidate_rays(scan.points, scan.mask, padded, box_mask, CFG)
+    pool = ray_pool(scan.points, scan.mask, padded, box_mask, ground, cand, CFG)
+    host = jax.device_get(pool)
+    rows = np.array([3, 0, 8, 8, 12], np.int32)  # 12: a padding row
+    per_box = ("inside", "near", "first", "last", "n_lost", "n_rays", "n_steps")
+    sub = pool._replace(**{name: getattr(pool, name)[rows] for name in per_box})
+    assert int(np.asarray(host.n_rays)[rows].max()) > 64
+    for slots in (64, 2048):
+        want = jax.device_get(box_rays(sub, slots))
+        got = chunk_rays(host, rows, slots)
+        for name in BoxRays._fields:
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), name)
+
+
 def test_self_margin_only_moves_points_between_sources(real):
     """self_margin = 0 is the paper's literal split (self: the ray's point lies in the box),
     checked against the reference; any margin keeps the measured points and the occluded total,
     and a ray whose point lies within the margin outside the box turns obstacle into self."""
     frame, boxes, ground, res, _, _ = real["000010"]
-    scan = pad_scan(frame.points)
     literal = dataclasses.replace(CFG, self_margin=0.0)
-    out = jax.device_get(occlude_scan(scan.points, scan.mask, boxes, None, ground, literal))
+    out = fixed_scan(frame, boxes, ground, literal)
     meas, found = march(frame.points, boxes, ground, self_margin=0.0)
     m = len(boxes)
     np.testing.assert_array_equal(out.n_measured, meas)
@@ -236,7 +303,8 @@ def test_capacity_ladders_within_bounds():
     c = obj(10, 10**6)  # beyond every rung: the bounds (what overflows is counted)
     assert (c.max_rays_per_object, c.max_occluded_per_object) == (3000, 70000)
     assert [padded_box_count(m) for m in (0, 1, 8, 9, 16, 17, 40)] == [
-        16, 16, 16, 16, 16, 32, 64]
+        16, 16, 16, 16, 16, 32, 48]
+    assert box_groups(0) == [(0, 0)] and box_groups(40) == [(0, 16), (16, 32), (32, 40)]
     # per box: 9 small boxes -> chunks of 8 (the second padded with its first box), one of the
     # middle rung (a chunk of 2), two at the bounds (last rung capped, and beyond every rung)
     n_rays = [10] * 9 + [3000, 10, 10]
@@ -256,19 +324,27 @@ def test_long_rays_pool_sizes_and_overflow(real):
     """Rays whose in-box steps lie beyond the ground window get every ground piece, in a pool
     solved at the smallest of three sizes that holds them. On frame 10 the default window leaves
     144 such rays (middle size), a 2-piece window 1450 (the full pool): the counts must not
-    change; a pool too small for them counts the unresolved rays as overflow."""
+    change; a pool too small for them counts the unresolved rays as overflow. (The stages of
+    ``occlude_scan`` one by one: only ``ray_pool`` reads these two settings.)"""
     frame, boxes, ground, res, _, _ = real["000010"]
     scan = pad_scan(frame.points)
+    padded, box_mask = pad_boxes(boxes, 16)
     m = len(boxes)
-    for window, long_rays in ((8, 2048), (2, 2048), (1, 4096)):
+    cand = candidate_rays(scan.points, scan.mask, padded, box_mask, CFG)
+
+    def staged(window, long_rays):
         cfg = dataclasses.replace(CFG, ground_window=window, max_long_rays=long_rays)
-        out = jax.device_get(occlude_scan(scan.points, scan.mask, boxes, None, ground, cfg))
+        pool = ray_pool(scan.points, scan.mask, padded, box_mask, ground, cand, cfg)
+        return jax.device_get(occluded_points(pool, CFG)), pool
+
+    for window, long_rays in ((8, 2048), (2, 2048), (1, 4096)):
+        out, _ = staged(window, long_rays)
         for name in ("n_measured", "n_obstacle", "n_self", "n_overflow"):
-            np.testing.assert_array_equal(getattr(out, name), getattr(res, name)[:m], name)
-    cfg = dataclasses.replace(CFG, ground_window=2, max_long_rays=1024)
-    out = jax.device_get(occlude_scan(scan.points, scan.mask, boxes, None, ground, cfg))
+            np.testing.assert_array_equal(getattr(out, name)[:m], getattr(res, name)[:m], name)
+    out, pool = staged(2, 1024)
+    assert int(np.asarray(pool.n_lost).sum()) > 0  # unresolved rays: counted as lost
     assert int(out.n_dropped_rays.sum()) > 0 and int(out.n_overflow.sum()) > 0
-    assert np.all(out.n_obstacle + out.n_self <= res.n_obstacle[:m] + res.n_self[:m])
+    assert np.all(out.n_obstacle[:m] + out.n_self[:m] <= res.n_obstacle[:m] + res.n_self[:m])
 
 
 # ----------------------------------------------------------------------------- small scenes
@@ -287,23 +363,16 @@ def scene(seed=0, n=3000):
 SMALL = OcclusionConfig(max_pool_rays=4096, max_rays_per_object=2048, max_occluded_per_object=8192)
 
 
-def test_small_scene_matches_reference_and_jit_equals_nojit():
+def test_small_scene_matches_reference():
+    """A car-sized box on a tilted plane: counts against the marching reference. (The fused
+    program against the separately compiled stages: test_ladder_capacities_equal_fixed_capacities
+    and test_frames_of_many_boxes_run_in_groups, on real frames.)"""
     pts, box, ground = scene()
     out = occlude_object(pts, None, box, ground, SMALL)
     meas, found = march(pts, box[None], ground)
     assert int(out.n_measured) == meas[0] > 0
     assert close(out.n_self, (found[0][:, 5] == 1).sum()) and int(out.n_self) > 0
     assert close(out.n_obstacle, (found[0][:, 5] == 0).sum()) and int(out.n_obstacle) > 0
-    # eager execution (op by op; XLA's fusion may round differently by an ulp)
-    tiny = OcclusionConfig(max_pool_rays=512, max_rays_per_object=256,
-                           max_occluded_per_object=1024)
-    sub = pts[:400]
-    fast = jax.device_get(occlude_object(sub, None, box, ground, tiny))
-    with jax.disable_jit():
-        slow = jax.device_get(occlude_object(sub, None, box, ground, tiny))
-    assert int(fast.n_self) > 0 and int(fast.n_obstacle) > 0
-    for a, b in zip(jax.tree_util.tree_leaves(fast), jax.tree_util.tree_leaves(slow), strict=True):
-        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), atol=1e-5)
 
 
 def test_scan_equals_vmap_of_object_and_one_compilation():

@@ -349,3 +349,119 @@ def _trained_copy_of(model):
 
     nnx.update(model, forward(state, jnp.asarray(_data(9, 4, 24, 4)), jnp.ones((4, 24), bool)))
     return model
+
+
+# ------------------------------------------------------------------ mixed-precision matmuls
+
+
+def _pair(matmul_dtype, width=0.125, d=4, c=5):
+    """(default model, model with ``matmul_dtype``) holding the same parameters; the T-Nets'
+    output kernels are random, so their transforms (and their bf16 MLPs) matter."""
+    ref = PointNet(d, c, width=width, rngs=nnx.Rngs(params=3, dropout=4))
+    for i, (path, var) in enumerate(nnx.to_flat_state(nnx.state(ref, nnx.Param))):
+        if path[-1] == "kernel" and "out" in path:
+            var[...] = 0.05 * jax.random.normal(jax.random.key(i), var.shape)
+    other = PointNet(d, c, width=width, matmul_dtype=matmul_dtype, rngs=nnx.Rngs(7))
+    nnx.update(other, nnx.state(ref))
+    return ref, other
+
+
+def _shared_mlp_outputs(model, pts, mask, x1=None):
+    """Train-mode outputs of PointNet's four shared MLPs (all of its bf16 layers): the input
+    T-Net's and MLP1 on the filled points, the feature T-Net's and MLP2 (pooled) on ``x1``
+    (default: this model's MLP1 output)."""
+    from occjax.models.pointnet import fill_padding
+
+    model.train()
+    x0 = fill_padding(pts, mask)
+    out = [model.input_tnet.mlp(x0, mask, pool=True), model.mlp1(x0, mask)]
+    x1 = out[1] if x1 is None else x1
+    out += [model.feature_tnet.mlp(x1, mask, pool=True), model.mlp2(x1, mask, pool=True)]
+    return [np.asarray(x) for x in out]
+
+
+def _forward(model, pts, mask, train, run=True):
+    """Jitted (logits, transform, new batch stats) (None unless ``run``) and the lowered
+    program's text."""
+    getattr(model, "train" if train else "eval")()
+    graphdef, state = nnx.split(model)
+
+    def fwd(state, x, m):
+        mdl = nnx.merge(graphdef, state, copy=True)
+        logits, t = mdl(x, m, dropout_key=jax.random.key(0))
+        return logits, t, nnx.state(mdl, nnx.BatchStat)
+
+    lowered = jax.jit(fwd).lower(state, pts, mask)
+    return lowered.compile()(state, pts, mask) if run else None, lowered.as_text()
+
+
+def _mp_data():
+    rng = np.random.default_rng(11)
+    pts = jnp.asarray(rng.normal(size=(4, 64, 4)).astype(np.float32))
+    mask = jnp.asarray(rng.random((4, 64)) < 0.9)
+    return pts, mask
+
+
+def test_matmul_dtype_float32_is_the_default_program_bit_for_bit():
+    """``matmul_dtype="float32"`` lowers to the very program of a model built without it."""
+    ref, f32 = _pair("float32")
+    assert f32.matmul_dtype == ref.matmul_dtype == "float32"
+    pts, mask = _mp_data()
+    for train in (False, True):
+        out1, text1 = _forward(ref, pts, mask, train, run=train)
+        out2, text2 = _forward(f32, pts, mask, train, run=train)
+        assert text1 == text2 and "bf16" not in text1
+    for a, b in zip(jax.tree.leaves(out1), jax.tree.leaves(out2), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_matmul_dtype_bfloat16_close_to_float32_with_f32_params():
+    ref, bf16 = _pair("bfloat16")
+    assert bf16.matmul_dtype == "bfloat16" and ref.matmul_dtype == "float32"
+    for model in (ref, bf16):  # parameters and statistics are stored in f32 either way
+        for kind in (nnx.Param, nnx.BatchStat):
+            dtypes = {x.dtype for x in jax.tree.leaves(nnx.state(model, kind))}
+            assert dtypes == {np.dtype("float32")}
+    pts, mask = _mp_data()
+    (l1, t1, _), _ = _forward(ref, pts, mask, train=False)
+    (l2, t2, _), text = _forward(bf16, pts, mask, train=False)
+    # every shared-MLP layer (input T-Net 3, MLP1 2, feature T-Net 3, MLP2 2) is one
+    # bf16 x bf16 -> f32 dot_general; no other dot is bf16
+    bf16_dots = [ln for ln in text.splitlines() if "dot_general" in ln and "bf16" in ln]
+    assert len(bf16_dots) == 10, bf16_dots
+    assert all(ln.rstrip().endswith("xf32>") for ln in bf16_dots)
+    assert l2.dtype == t2.dtype == jnp.float32
+    l1, l2, t1, t2 = (np.asarray(x) for x in (l1, l2, t1, t2))
+    assert np.isfinite(l2).all() and not np.array_equal(l1, l2)  # the bf16 path ran
+    assert np.abs(l2 - l1).max() <= 2e-2 * np.abs(l1).max(), (l1, l2)
+    assert np.abs(t2 - t1).max() <= 2e-2 * np.abs(t1).max(), (t1, t2)
+    # Train mode: the FC layers' f32 batch norm (head and T-Nets) over only 4 samples amplifies
+    # any difference of its inputs (~15x here), so the shared MLPs' outputs (batch statistics
+    # of all 256 points) are what is compared, on the same inputs.
+    outs = _shared_mlp_outputs(ref, pts, mask)
+    outs_bf16 = _shared_mlp_outputs(bf16, pts, mask, x1=outs[1])
+    for a, b in zip(outs, outs_bf16, strict=True):
+        assert np.abs(b - a).max() <= 2e-2 * np.abs(a).max()
+
+
+def test_matmul_dtype_bfloat16_train_gradients_finite_f32():
+    _, bf16 = _pair("bfloat16")
+    pts, mask = _mp_data()
+    bf16.train()
+    graphdef, params, rest = nnx.split(bf16, nnx.Param, ...)
+
+    def loss(params):
+        mdl = nnx.merge(graphdef, params, rest, copy=True)
+        logits, t = mdl(pts, mask, dropout_key=jax.random.key(0))
+        return jnp.sum(jnp.sin(logits)) + feature_transform_regularizer(t)
+
+    grads = jax.tree.leaves(jax.jit(jax.grad(loss))(params))
+    assert grads and all(g.dtype == jnp.float32 for g in grads)
+    assert all(np.isfinite(np.asarray(g)).all() for g in grads)
+    assert any(np.abs(np.asarray(g)).max() > 0 for g in grads)
+
+
+@pytest.mark.parametrize("bad", ["float16", "bf16", "", None, jnp.bfloat16])
+def test_matmul_dtype_invalid_raises(bad):
+    with pytest.raises(ValueError, match="matmul_dtype must be one of float32, bfloat16"):
+        PointNet(4, 5, width=0.125, matmul_dtype=bad, rngs=nnx.Rngs(0))

@@ -3,7 +3,7 @@ DGCNN (``--model dgcnn``, JAX only) against occjax's PointNet.
 
 ``python -m occjax.bench train [--json] [--model pointnet|dgcnn] [--k 20] [--batch 32]
 [--points 512] [--input-dim 4] [--width 1.0] [--classes 7] [--steps N] [--repeats R]
-[--preset full|small] [--torch-impl linear|conv1d|both]``
+[--preset full|small] [--torch-impl linear|conv1d|both] [--matmul-dtype float32|bfloat16]``
 
 What is timed, in one process on the same machine, after warm-up:
 
@@ -32,7 +32,15 @@ occjax's JAX PointNet of the same shape in interleaved blocks as the reference
 Both modes report the compiled train step's cost: ``flops_per_step`` (XLA's cost analysis of the
 compiled step), ``gflops_per_s`` (that over the median step time) and, measured in the same
 run, ``matmul_peak_gflops_per_s``: a plain jitted ``dot_general`` of the step's largest matmul
-(``matmul_shape``), i.e. what this machine reaches on the step's dominant operation.
+(``matmul_shape``), i.e. what this machine reaches on the step's dominant operation, with
+that matmul's own operand and result dtypes (``matmul_peak_dtype``, e.g. ``f32 x f32 -> f32``).
+
+``--matmul-dtype bfloat16`` builds occjax's PointNet with ``matmul_dtype="bfloat16"`` (its
+shared-MLP matmuls with bf16 operands and f32 accumulation; :mod:`occjax.models.pointnet`),
+recorded as ``matmul_dtype`` in the result; the PyTorch twin stays f32. The step's largest
+matmul is then the forward bf16 product (ties of equal flops: the first in program order; the
+backward products of the same size are f32), so ``matmul_peak_gflops_per_s`` times a
+``bf16 x bf16 -> f32`` dot. PointNet only (``--model dgcnn`` refuses it).
 
 PyTorch is an optional extra: ``make install-bench`` (or ``pip install -e '.[bench]'``).
 Exit status 2 when it is missing (PointNet mode only).
@@ -102,7 +110,7 @@ _DOT_RE = re.compile(
     r"stablehlo\.dot_general[^\n]*?"
     r"(?:batching_dims = \[([\d, ]*)\] x \[([\d, ]*)\],\s*)?"
     r"contracting_dims = \[([\d, ]*)\] x \[([\d, ]*)\]"
-    r"[^\n]*?:\s*\(tensor<([\dx]+)x(\w+)>, tensor<([\dx]+)x\w+>\)\s*->\s*tensor<([\dx]+)x"
+    r"[^\n]*?:\s*\(tensor<([\dx]+)x(\w+)>, tensor<([\dx]+)x(\w+)>\)\s*->\s*tensor<([\dx]+)x(\w+)>"
 )
 
 
@@ -112,16 +120,23 @@ def _dims(text: str) -> tuple[int, ...]:
 
 def largest_matmul(stablehlo: str) -> dict[str, Any] | None:
     """The ``dot_general`` with the most flops in a lowered program's StableHLO text:
-    {lhs, rhs (shapes), batch and contracting dims of each, dtype, flops (2 * output size *
-    contracted size)}, or None without one."""
+    {lhs, rhs (shapes), batch and contracting dims of each, dtype (the lhs element type, e.g.
+    ``f32``, ``bf16``), rhs_dtype, out_dtype, flops (2 * output size * contracted size)}, or
+    None without one. Ties: the first in program order."""
     best = None
     for m in _DOT_RE.finditer(stablehlo):
         lb, rb, lc, rc = (_dims(g or "") for g in m.group(1, 2, 3, 4))
-        lhs, rhs, out = (_dims(m.group(i).replace("x", ",")) for i in (5, 7, 8))
+        lhs, rhs, out = (_dims(m.group(i).replace("x", ",")) for i in (5, 7, 9))
         flops = 2 * math.prod(out) * math.prod(lhs[d] for d in lc)
         if best is None or flops > best["flops"]:
             best = dict(lhs=lhs, rhs=rhs, lhs_batch=lb, rhs_batch=rb, lhs_contract=lc)
-            best.update(rhs_contract=rc, dtype=m.group(6), flops=flops)
+            best.update(
+                rhs_contract=rc,
+                dtype=m.group(6),
+                rhs_dtype=m.group(8),
+                out_dtype=m.group(10),
+                flops=flops,
+            )
     return best
 
 
@@ -145,18 +160,23 @@ def step_cost(jitted: Callable, *args) -> dict[str, Any]:
 
 def matmul_peak_gflops(spec: dict[str, Any] | None, seconds: float = 1.0) -> float:
     """GFLOP/s of a plain jitted ``lax.dot_general`` of shape ``spec`` (from
-    :func:`largest_matmul`) on random inputs: the best of repeated blocks over ``seconds``."""
+    :func:`largest_matmul`) on random inputs of its operand dtypes, with its result dtype as
+    ``preferred_element_type`` (a ``bf16 x bf16 -> f32`` dot stays one): the best of repeated
+    blocks over ``seconds``."""
     import jax
     import jax.numpy as jnp
 
     if spec is None:
         return float("nan")
     dims = ((spec["lhs_contract"], spec["rhs_contract"]), (spec["lhs_batch"], spec["rhs_batch"]))
-    dtype = {"bf16": jnp.bfloat16, "f16": jnp.float16}.get(spec["dtype"], jnp.float32)
+    lhs_dtype, rhs_dtype, out_dtype = (
+        _JNP_DTYPES.get(spec.get(k) or spec["dtype"], jnp.float32)
+        for k in ("dtype", "rhs_dtype", "out_dtype")
+    )
     k1, k2 = jax.random.split(jax.random.key(0))
-    lhs = jax.random.normal(k1, spec["lhs"], dtype)
-    rhs = jax.random.normal(k2, spec["rhs"], dtype)
-    dot = jax.jit(lambda a, b: jax.lax.dot_general(a, b, dims))
+    lhs = jax.random.normal(k1, spec["lhs"], jnp.float32).astype(lhs_dtype)
+    rhs = jax.random.normal(k2, spec["rhs"], jnp.float32).astype(rhs_dtype)
+    dot = jax.jit(lambda a, b: jax.lax.dot_general(a, b, dims, preferred_element_type=out_dtype))
     jax.block_until_ready(dot(lhs, rhs))
     best, t_end = float("inf"), time.perf_counter() + seconds
     reps = 1
@@ -171,6 +191,17 @@ def matmul_peak_gflops(spec: dict[str, Any] | None, seconds: float = 1.0) -> flo
             break
         reps = min(64, max(1, int(0.05 / max(dt, 1e-6))))
     return spec["flops"] / best / 1e9
+
+
+_JNP_DTYPES = {"bf16": "bfloat16", "f16": "float16", "f32": "float32", "f64": "float64"}
+
+
+def _peak_dtype_str(spec: dict[str, Any] | None) -> str | None:
+    """``'bf16 x bf16 -> f32'``: the operand and result dtypes the peak was measured with."""
+    if spec is None:
+        return None
+    lhs = spec["dtype"]
+    return f"{lhs} x {spec.get('rhs_dtype') or lhs} -> {spec.get('out_dtype') or lhs}"
 
 
 def _matmul_str(spec: dict[str, Any] | None) -> str | None:
@@ -197,7 +228,12 @@ class JaxRunner:
         from occjax.models import make_model
 
         model_cfg = ml_collections.ConfigDict(
-            dict(name="pointnet", width=args.width, dropout_rate=0.3)
+            dict(
+                name="pointnet",
+                width=args.width,
+                dropout_rate=0.3,
+                matmul_dtype=getattr(args, "matmul_dtype", "float32"),
+            )
         )
         model = make_model(
             model_cfg,
@@ -387,6 +423,7 @@ def _cost_fields(runner, train_steps_per_s: float) -> dict[str, Any]:
         "matmul_shape": _matmul_str(cost["matmul"]),
         "matmul_flops": None if cost["matmul"] is None else cost["matmul"]["flops"],
         "matmul_peak_gflops_per_s": matmul_peak_gflops(cost["matmul"]),
+        "matmul_peak_dtype": _peak_dtype_str(cost["matmul"]),
     }
 
 
@@ -434,6 +471,7 @@ def run(args) -> dict[str, Any]:
     b = args.batch
     result: dict[str, Any] = {
         "model": "pointnet",
+        "matmul_dtype": getattr(args, "matmul_dtype", "float32"),
         "preset": args.preset or "custom",
         "batch": b,
         "points": args.points,
@@ -627,6 +665,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         default=0,
         help="torch.set_num_threads (default 0: every usable CPU, like XLA)",
     )
+    p.add_argument(
+        "--matmul-dtype",
+        choices=("float32", "bfloat16"),
+        default="float32",
+        help="JAX PointNet's shared-MLP matmul operands (bfloat16: f32 accumulation; "
+        "config model.matmul_dtype); the PyTorch twin stays float32",
+    )
     p.add_argument("--no-pipeline", action="store_true", help="skip timing the input pipeline")
     p.add_argument(
         "--malloc",
@@ -647,6 +692,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
     if args.warmup < 0 or args.width <= 0 or args.k < 1:
         p.error("--warmup must be >= 0, --width > 0 and --k >= 1")
+    if args.model == "dgcnn" and args.matmul_dtype != "float32":
+        p.error("--matmul-dtype bfloat16 applies to --model pointnet only")
     return args
 
 
@@ -686,7 +733,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(
         f"PointNet D={b['input_dim']} width={b['width']} batch={b['batch']} points={b['points']} "
-        f"params={b['num_params']} on {b['device']} (load {b['loadavg_1min'][0]:.2f} -> "
+        f"params={b['num_params']} matmul {b['matmul_dtype']} on {b['device']} "
+        f"(load {b['loadavg_1min'][0]:.2f} -> "
         f"{b['loadavg_1min'][-1]:.2f})"
     )
     print(
@@ -719,7 +767,8 @@ def main(argv: list[str] | None = None) -> int:
 def _print_cost(b: dict[str, Any]) -> None:
     print(
         f"train step {b['flops_per_step'] / 1e9:.2f} GFLOP -> {b['gflops_per_s']:.1f} GFLOP/s; "
-        f"largest matmul {b['matmul_shape']}: {b['matmul_peak_gflops_per_s']:.1f} GFLOP/s alone"
+        f"largest matmul {b['matmul_shape']}: {b['matmul_peak_gflops_per_s']:.1f} GFLOP/s alone "
+        f"({b['matmul_peak_dtype']})"
     )
 
 

@@ -35,6 +35,24 @@ batch-norm statistics can be updated under ``jax.grad``), then read the new stat
 
 Batch norm uses PyTorch's conventions (momentum 0.1 on the new batch, i.e. Flax
 ``momentum=0.9``; epsilon 1e-5) so the model matches the usual PyTorch PointNet.
+
+Mixed precision (``matmul_dtype``, opt-in, a CPU / GPU throughput trial): with ``"bfloat16"``
+every shared-MLP layer's product ``h (B * N, C_in) @ (W * s) (C_in, C_out)`` (main MLPs and
+both T-Nets' MLPs: nearly all the FLOPs) casts both operands to bfloat16 and runs as
+``lax.dot_general(..., preferred_element_type=float32)``, so it accumulates and returns f32.
+Nothing else changes: parameters are stored in f32 (``W * s`` is formed in f32, then cast),
+batch-norm statistics (:func:`linear_moments`, from the f32 layer input), bias + ReLU, pooling,
+the T-Net transforms applied to the points, the FC layers, logits and loss all stay f32. The
+default ``"float32"`` is the plain f32 ``h @ (W * s)``, bit for bit the model without the option.
+Under ``jax.grad`` only that forward product is a bf16 matmul: JAX's transpose of
+``dot_general`` forms the two backward products (input and kernel cotangents) as f32 matmuls of
+the bf16-rounded operands and rounds the cotangents of the cast operands to bf16, so in a train
+step about a third of the shared-MLP FLOPs run in bf16 (all of them at inference).
+Whether bf16 helps depends on the hardware: GPUs and CPUs with native bf16 dot units (AMX,
+AVX512-BF16) may gain; on a CPU without them XLA may emulate bf16 (convert to f32 around the
+dot) and be slower. Compare with ``python -m occjax.bench train --matmul-dtype bfloat16``
+(figures on the 2-core Xeon of this project, AVX-512 without AVX512-BF16: slower;
+``experiments/README.md``, section 6).
 """
 
 from __future__ import annotations
@@ -44,7 +62,9 @@ import jax.numpy as jnp
 from flax import nnx
 
 __all__ = [
+    "MATMUL_DTYPES",
     "PointNet",
+    "check_matmul_dtype",
     "TNet",
     "MaskedBatchNorm",
     "feature_transform_regularizer",
@@ -67,6 +87,18 @@ TNET_FC = (512, 256)
 MLP1 = (64, 64)
 MLP2 = (64, 128, 1024)  # first entry is the feature width F (input of MLP2), not a layer
 HEAD_FC = (512, 256)
+
+# Allowed ``matmul_dtype`` values (operand dtype of the shared-MLP matmuls; f32 accumulation).
+MATMUL_DTYPES = ("float32", "bfloat16")
+
+
+def check_matmul_dtype(matmul_dtype: str) -> str:
+    """``matmul_dtype`` if it is one of :data:`MATMUL_DTYPES`, else a ValueError."""
+    if not isinstance(matmul_dtype, str) or matmul_dtype not in MATMUL_DTYPES:
+        raise ValueError(
+            f"matmul_dtype must be one of {', '.join(MATMUL_DTYPES)}, got {matmul_dtype!r}"
+        )
+    return matmul_dtype
 
 
 def scaled_width(channels: int, width: float) -> int:
@@ -205,9 +237,21 @@ class SharedMLP(nnx.Module):
     statistics. Each layer is one matmul
     ``relu(x @ (W * s) + t)``; the pooled layer is ``relu(max_n (x @ (W * s)) + t)``, so its
     (B, N, C_out) output is never normalised point by point.
+
+    ``matmul_dtype="bfloat16"``: that matmul's operands ``x`` (R, C_in) and ``W * s``
+    (C_in, C_out), both f32, are cast to bf16 and multiplied with f32 accumulation and f32
+    output (``preferred_element_type``); the batch statistics still come from the f32 ``x``.
     """
 
-    def __init__(self, in_features: int, widths: tuple[int, ...], *, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        in_features: int,
+        widths: tuple[int, ...],
+        *,
+        matmul_dtype: str = "float32",
+        rngs: nnx.Rngs,
+    ):
+        self.matmul_dtype = check_matmul_dtype(matmul_dtype)
         dims = (in_features, *widths)
         self.linears = nnx.List(
             [nnx.Linear(a, b, rngs=rngs) for a, b in zip(dims[:-1], dims[1:], strict=True)]
@@ -222,7 +266,15 @@ class SharedMLP(nnx.Module):
         for i, (linear, norm) in enumerate(zip(self.linears, self.norms, strict=True)):
             kernel = linear.kernel[...]
             s, t = norm.affine(h, valid, kernel, linear.bias[...])
-            y = h @ (kernel * s)
+            if self.matmul_dtype == "float32":
+                y = h @ (kernel * s)
+            else:
+                y = jax.lax.dot_general(
+                    h.astype(jnp.bfloat16),
+                    (kernel * s).astype(jnp.bfloat16),
+                    (((1,), (0,)), ((), ())),
+                    preferred_element_type=jnp.float32,
+                )
             if pool and i == last:
                 pooled = jax.nn.relu(pool_max(y.reshape(b, n, -1)) + t)
                 return jnp.where(jnp.any(mask, axis=1)[:, None], pooled, 0.0)
@@ -264,14 +316,17 @@ class FCStack(nnx.Module):
 class TNet(nnx.Module):
     """Predicts a (k, k) transform per sample; exactly the identity at initialisation.
 
-    ``__call__(x (B, N, k), mask (B, N) bool) -> (B, k, k)``.
+    ``__call__(x (B, N, k), mask (B, N) bool) -> (B, k, k)``. ``matmul_dtype``: that of its
+    shared MLP (:class:`SharedMLP`); the FC layers and the output stay f32.
     """
 
-    def __init__(self, k: int, *, width: float = 1.0, rngs: nnx.Rngs):
+    def __init__(
+        self, k: int, *, width: float = 1.0, matmul_dtype: str = "float32", rngs: nnx.Rngs
+    ):
         self.k = k
         mlp = tuple(scaled_width(c, width) for c in TNET_MLP)
         fc = tuple(scaled_width(c, width) for c in TNET_FC)
-        self.mlp = SharedMLP(k, mlp, rngs=rngs)
+        self.mlp = SharedMLP(k, mlp, matmul_dtype=matmul_dtype, rngs=rngs)
         self.fc = FCStack(mlp[-1], fc, dropout_rate=None, rngs=rngs)
         identity = jnp.eye(k, dtype=jnp.float32).reshape(-1)
         self.out = nnx.Linear(
@@ -297,6 +352,11 @@ class PointNet(nnx.Module):
       dropout_rate: dropout probability after the classifier FC layers (paper: 0.3).
       global_dim: G, per-sample global features (e.g. the box's l, w, h) concatenated to the
         pooled feature before the classifier head; 0 = none.
+      matmul_dtype: ``"float32"`` (default) or ``"bfloat16"``: operand dtype of every
+        shared-MLP matmul (main MLPs and both T-Nets', f32 accumulation and output via
+        ``lax.dot_general(preferred_element_type=float32)``); see the module docstring.
+        Parameters, batch-norm statistics, FC layers, logits and loss stay f32 either way.
+        A ValueError for any other value.
       rngs: ``nnx.Rngs`` with a ``params`` and a ``dropout`` stream (or a default one).
 
     ``__call__(points (B, N, D) f32, mask (B, N) bool, *, global_features=None (B, G) f32,
@@ -315,8 +375,10 @@ class PointNet(nnx.Module):
         width: float = 1.0,
         dropout_rate: float = 0.3,
         global_dim: int = 0,
+        matmul_dtype: str = "float32",
         rngs: nnx.Rngs,
     ):
+        check_matmul_dtype(matmul_dtype)
         if input_dim < 1 or num_classes < 2:
             raise ValueError(
                 f"need input_dim >= 1 and num_classes >= 2, got {input_dim}, {num_classes}"
@@ -327,14 +389,16 @@ class PointNet(nnx.Module):
         self.num_classes = num_classes
         self.width = width
         self.global_dim = int(global_dim)
+        self.matmul_dtype = matmul_dtype
         mlp1 = tuple(scaled_width(c, width) for c in MLP1)
         mlp2 = tuple(scaled_width(c, width) for c in MLP2[1:])
         head = tuple(scaled_width(c, width) for c in HEAD_FC)
         self.feature_dim = mlp1[-1]
-        self.input_tnet = TNet(input_dim, width=width, rngs=rngs)
-        self.mlp1 = SharedMLP(input_dim, mlp1, rngs=rngs)
-        self.feature_tnet = TNet(self.feature_dim, width=width, rngs=rngs)
-        self.mlp2 = SharedMLP(self.feature_dim, mlp2, rngs=rngs)
+        md = matmul_dtype
+        self.input_tnet = TNet(input_dim, width=width, matmul_dtype=md, rngs=rngs)
+        self.mlp1 = SharedMLP(input_dim, mlp1, matmul_dtype=md, rngs=rngs)
+        self.feature_tnet = TNet(self.feature_dim, width=width, matmul_dtype=md, rngs=rngs)
+        self.mlp2 = SharedMLP(self.feature_dim, mlp2, matmul_dtype=md, rngs=rngs)
         self.head = FCStack(mlp2[-1] + self.global_dim, head, dropout_rate=dropout_rate, rngs=rngs)
         self.classifier = nnx.Linear(head[-1], num_classes, rngs=rngs)
 
