@@ -35,8 +35,9 @@ from occjax.data.kitti import frame_paths, load_frame
 from occjax.files import atomic_write_bytes, atomic_write_json
 from occjax.frame import SAMPLE_MODES, FrameSettings, process_frame
 
-CACHE_VERSION = 5  # 4: one sample per input mode, ladder capacities, content fingerprints;
-# 5: ground second pass, per-box object rungs (other slot arrays: other samples)
+CACHE_VERSION = 6  # 4: one sample per input mode, ladder capacities, content fingerprints;
+# 5: ground second pass, per-box object rungs (other slot arrays: other samples);
+# 6: boxes in groups of 16, a ray pool per group (frames of > 16 boxes whose pool overflowed)
 PER_OBJECT = (
     "type",
     "occluded",
