@@ -820,8 +820,12 @@ def ground_blocks(
     """
     f = np.linspace(1.0 / samples, 1.0, samples)
     p = dirs[:, None, :] * (t[:, None, None] * f[None, :, None])
-    z = tr.terrain_height(terrain, p[..., 0], p[..., 1])
-    return np.any(p[..., 2] < z - tol, axis=1)
+    # the ground is evaluated only where the sample is below its ceiling (most are above)
+    maybe = p[..., 2] < tr.terrain_ceiling(terrain, p[..., 0], p[..., 1]) - tol
+    x, y, z = p[maybe].T
+    below = np.zeros(maybe.shape, bool)
+    below[maybe] = z < tr.terrain_height(terrain, x, y) - tol
+    return np.any(below, axis=1)
 
 
 def object_visibility(
@@ -832,21 +836,39 @@ def object_visibility(
     A ``visibility_rays`` grid of directions spans the object's angular extent, much finer than
     the lidar. "Alone" keeps the ground (a ray the ground blocks first does not count) and drops
     every other shape; "seeing" additionally needs no other primitive nearer than the object.
+    ``intervals``: the primitives' :func:`raycast.angular_intervals` ((P, 4) array or list);
     ``boxes``: (P, 2, 3) the primitives' bounds when already known.
     """
     members = np.flatnonzero(groups == obj_id)
     if boxes is None:
-        boxes = np.array([rc.bounds(int(kinds[i]), rows[i]) for i in range(len(kinds))])
+        boxes = rc.bounds_each(kinds, rows)
     lo = boxes[members, 0].min(axis=0)
     hi = boxes[members, 1].max(axis=0)
     iv = rc.angular_interval(np.stack([lo, hi]))
     n_az, n_el = cfg.visibility_rays
     dirs = rc.interval_rays(iv, n_az, n_el)
-    t_obj, _ = rc.nearest_hit(kinds[members], rows[members], dirs)
+    az, el = rc.interval_grid(iv, n_az, n_el)
+    intervals = np.asarray(intervals, float).reshape(-1, 4)
+    # each primitive is cast only on the fine rays within its own angular interval
+    member_rays = rc.rays_within(az, el, intervals[members])
+    t_obj, _ = rc.nearest_hit(
+        kinds[members], rows[members], dirs, candidates=[np.flatnonzero(m) for m in member_rays]
+    )
     hit = np.flatnonzero(np.isfinite(t_obj))
     hit = hit[~ground_blocks(terrain, dirs[hit], t_obj[hit])]
-    others = np.flatnonzero(rc.intervals_overlap(iv, intervals) & (groups != obj_id))
-    t_other, _ = rc.nearest_hit(kinds[others], rows[others], dirs[hit])
+    if len(hit) == 0:
+        return 0, 0
+    # Only the count of rays with nothing nearer matters, so a primitive whose box lies beyond
+    # the object's farthest hit cannot change it (its hits are all farther; the margin is far
+    # above the rounding of hit ranges and bounds) and is not cast.
+    t_far = t_obj[hit].max()
+    candidates = np.flatnonzero(rc.intervals_overlap(iv, intervals) & (groups != obj_id))
+    box_range = np.linalg.norm(np.clip(0.0, boxes[candidates, 0], boxes[candidates, 1]), axis=1)
+    others = candidates[box_range <= t_far * (1 + 1e-6) + 1e-6]
+    other_rays = rc.rays_within(az, el, intervals[others])[:, hit]
+    t_other, _ = rc.nearest_hit(
+        kinds[others], rows[others], dirs[hit], candidates=[np.flatnonzero(m) for m in other_rays]
+    )
     return len(hit), int(np.sum(t_other > t_obj[hit]))
 
 
@@ -892,10 +914,8 @@ def render_placed(
 
     boxes = np.array([placed_box(p) for p in objects]).reshape(-1, 7)
     kinds, rows, albedo, dropout, groups = _flatten(objects, clutter)
-    prim_boxes = np.array([rc.bounds(int(k), r) for k, r in zip(kinds, rows, strict=True)]).reshape(
-        -1, 2, 3
-    )
-    intervals = [rc.angular_interval(b) for b in prim_boxes]
+    prim_boxes = rc.bounds_each(kinds, rows)
+    intervals = rc.angular_intervals(prim_boxes)
     fine = np.array(
         [
             object_visibility(i, kinds, rows, groups, intervals, terrain, cfg, prim_boxes)

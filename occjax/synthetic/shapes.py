@@ -54,7 +54,7 @@ def make_shape(name: str, subtype: str, parts: list[Part], *, drop_to_ground: bo
     """Collects parts; ``drop_to_ground`` shifts the solid so that its lowest point is at z = 0."""
     kinds = np.array([p.kind for p in parts], np.int8)
     rows = np.stack([p.row for p in parts])
-    bb = np.stack([rc.bounds(int(k), r) for k, r in zip(kinds, rows, strict=True)])
+    bb = rc.bounds_each(kinds, rows)
     lo, hi = bb[:, 0].min(0), bb[:, 1].max(0)
     if drop_to_ground and abs(lo[2]) > 1e-12:
         shift = np.array([0.0, 0.0, -lo[2]])

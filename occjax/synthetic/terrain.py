@@ -31,6 +31,7 @@ Parameter vectors of 30 numbers (made before the crossing existed) read as havin
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -111,7 +112,7 @@ def pack(t: Terrain) -> np.ndarray:
 
 def road_coordinates(params: np.ndarray, x, y) -> tuple[np.ndarray, np.ndarray]:
     """(s, lateral) road coordinates of velodyne points (x, y), m; lateral > 0 is left."""
-    t = unpack(params)
+    t = _cached_terrain(params)
     c, s_ = np.cos(t.heading), np.sin(t.heading)
     x, y = np.asarray(x, float), np.asarray(y, float)
     s = c * x + s_ * y
@@ -121,7 +122,7 @@ def road_coordinates(params: np.ndarray, x, y) -> tuple[np.ndarray, np.ndarray]:
 
 def road_frame(params: np.ndarray, s) -> tuple[np.ndarray, np.ndarray]:
     """Point on the centreline at road coordinate ``s`` (x, y) and the road's heading there."""
-    t = unpack(params)
+    t = _cached_terrain(params)
     s = np.asarray(s, float)
     lateral0 = -t.offset + 0.5 * t.curvature * s**2  # lateral of (s, 0) in the unbent frame
     c, sn = np.cos(t.heading), np.sin(t.heading)
@@ -132,7 +133,7 @@ def road_frame(params: np.ndarray, s) -> tuple[np.ndarray, np.ndarray]:
 
 def from_road(params: np.ndarray, s, lateral) -> np.ndarray:
     """Velodyne (x, y) of road coordinates (s, lateral) (exact inverse of road_coordinates)."""
-    t = unpack(params)
+    t = _cached_terrain(params)
     s, lateral = np.asarray(s, float), np.asarray(lateral, float)
     lat_unbent = lateral - t.offset + 0.5 * t.curvature * s**2
     c, sn = np.cos(t.heading), np.sin(t.heading)
@@ -142,8 +143,11 @@ def from_road(params: np.ndarray, s, lateral) -> np.ndarray:
 def _sin(arg):
     """sin of float64 arguments, reduced to [-pi, pi] in float64 and evaluated in float32 (about
     20x faster than NumPy's float64 sin here; error < 1e-6)."""
-    arg = arg - 2 * np.pi * np.rint(arg * (0.5 / np.pi))
-    return np.sin(arg.astype(np.float32)).astype(np.float64)
+    turns = np.rint(arg * (0.5 / np.pi))
+    turns *= 2 * np.pi
+    reduced = np.subtract(arg, turns, out=turns)
+    wave = reduced.astype(np.float32)
+    return np.sin(wave, out=wave).astype(np.float64)
 
 
 def _smoothstep(u):
@@ -159,37 +163,62 @@ def crossing_weight(t: Terrain, s, ramp: float | None = None):
     inside its edge (default ``curb_ramp``; a negative ramp: outside the edge)."""
     if t.crossing_half_width <= 0:
         return np.zeros_like(np.asarray(s, float))
+    return _crossing_weight_at(t, np.abs(s - t.crossing_s), ramp)
+
+
+def _crossing_weight_at(t: Terrain, distance, ramp: float | None = None):
+    """:func:`crossing_weight` from the ``distance`` |s - crossing_s| (m) to the cross street's
+    centre line (shared by the two weights of :func:`_raw_height`)."""
     ramp = t.curb_ramp if ramp is None else ramp
     edge = t.crossing_half_width + max(-ramp, 0.0)
-    return _smoothstep((edge - np.abs(s - t.crossing_s)) / abs(ramp))
+    return _smoothstep((edge - distance) / abs(ramp))
 
 
 def _raw_height(t: Terrain, x, y):
+    # In-place ufuncs evaluate the same IEEE operations, in the same order, as
+    # ``z = gx x + gy y + sum(waves) - camber u^2 + curb + verge`` written out (see
+    # _raw_height_scalar), with fewer temporaries.
     x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
     shape = x.shape
     x, y = x.ravel(), y.ravel()
     c, sn = np.cos(t.heading), np.sin(t.heading)
-    s = c * x + sn * y
-    lat = -sn * x + c * y + t.offset - 0.5 * t.curvature * s * s
-    z = t.gx * x + t.gy * y
+    s = c * x
+    s += sn * y
+    lat = -sn * x
+    lat += c * y
+    lat += t.offset
+    bend = 0.5 * t.curvature * s
+    bend *= s
+    lat -= bend
+    z = t.gx * x
+    z += t.gy * y
+    arg, arg_y = bend, np.empty_like(x)  # scratch
     for amp, kx, ky, phase in t.undulations:
-        wave = _sin(kx * x + ky * y + phase)
+        np.multiply(kx, x, out=arg)
+        arg += np.multiply(ky, y, out=arg_y)
+        arg += phase
+        wave = _sin(arg)
         wave *= amp
         z += wave
-    abs_lat = np.abs(lat)
-    u = np.minimum(abs_lat / t.half_width, 1.0)
+    left = lat > 0
+    abs_lat = np.abs(lat, out=lat)
+    u = abs_lat / t.half_width
+    np.minimum(u, 1.0, out=u)
     u *= u
     u *= t.camber
     z -= u
-    left = lat > 0
-    curb = _smoothstep((abs_lat - t.half_width) / t.curb_ramp)
+    excess = abs_lat - t.half_width  # beyond the curb line
+    curb = _smoothstep(excess / t.curb_ramp)
     curb *= np.where(left, t.curb_left, t.curb_right)
-    beyond = abs_lat - t.half_width - np.where(left, t.sidewalk_left, t.sidewalk_right)
+    beyond = np.subtract(excess, np.where(left, t.sidewalk_left, t.sidewalk_right), out=excess)
     lim = abs(t.verge_max)
-    verge = np.clip(t.verge_slope * np.maximum(beyond, 0.0), -lim, lim)
+    verge = np.maximum(beyond, 0.0, out=beyond)
+    np.multiply(t.verge_slope, verge, out=verge)
+    np.clip(verge, -lim, lim, out=verge)
     if t.crossing_half_width > 0:
-        curb *= 1.0 - crossing_weight(t, s)
-        verge *= 1.0 - crossing_weight(t, s, -CROSSING_VERGE_RAMP)
+        distance = np.abs(s - t.crossing_s)
+        curb *= 1.0 - _crossing_weight_at(t, distance)
+        verge *= 1.0 - _crossing_weight_at(t, distance, -CROSSING_VERGE_RAMP)
     z += curb
     z += verge
     return z.reshape(shape)
@@ -220,14 +249,51 @@ def _raw_height_scalar(t: Terrain, x: float, y: float) -> float:
     return z + curb + verge
 
 
+# Points per block of :func:`terrain_height`: the ~90 elementwise passes of _raw_height then run
+# on L2-resident temporaries (about 2x faster on large inputs; elementwise, so the same bits).
+_HEIGHT_BLOCK = 8192
+
+
+@functools.lru_cache(maxsize=16)
+def _unpacked_with_base(params_bytes: bytes) -> tuple[Terrain, float]:
+    """(:func:`unpack`, shift ``z0 - _raw_height(0, 0)``) of float64 parameters given as bytes
+    (cached: placing a frame's objects evaluates the same ground hundreds of times)."""
+    t = unpack(np.frombuffer(params_bytes, np.float64))
+    t.undulations.setflags(write=False)
+    return t, t.z0 - _raw_height_scalar(t, 0.0, 0.0)
+
+
+def _cached_terrain(params: np.ndarray) -> Terrain:
+    """:func:`unpack`, cached (its undulations are read-only)."""
+    return _unpacked_with_base(np.asarray(params, np.float64).tobytes())[0]
+
+
 def terrain_height(params: np.ndarray, x, y) -> np.ndarray:
     """Ground height z (m, velodyne frame) at (x, y) (any matching shapes)."""
-    t = unpack(params)
-    base = t.z0 - _raw_height_scalar(t, 0.0, 0.0)
+    t, base = _unpacked_with_base(np.asarray(params, np.float64).tobytes())
     if np.ndim(x) == 0 and np.ndim(y) == 0:
         return np.float64(base + _raw_height_scalar(t, float(x), float(y)))
-    x, y = np.asarray(x, float), np.asarray(y, float)
-    return base + _raw_height(t, x, y)
+    x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+    flat_x, flat_y = x.ravel(), y.ravel()
+    z = np.empty(flat_x.shape)
+    for start in range(0, len(z), _HEIGHT_BLOCK):
+        block = slice(start, start + _HEIGHT_BLOCK)
+        z[block] = base + _raw_height(t, flat_x[block], flat_y[block])
+    return z.reshape(x.shape)
+
+
+def terrain_ceiling(params: np.ndarray, x, y) -> np.ndarray:
+    """An upper bound of :func:`terrain_height` at (x, y) (m): the height's slope term plus the
+    most the other terms can add (waves, negative camber, curbs, verge) and a margin far above
+    rounding. Cheap: points above it are certainly above the ground."""
+    t, base = _unpacked_with_base(np.asarray(params, np.float64).tobytes())
+    rise = (
+        float(np.abs(t.undulations[:, 0]).sum())
+        + max(-t.camber, 0.0)
+        + max(t.curb_left, t.curb_right, 0.0)
+        + abs(t.verge_max)
+    )
+    return base + t.gx * np.asarray(x, float) + t.gy * np.asarray(y, float) + (rise + 1e-6)
 
 
 def terrain_normal(params: np.ndarray, x, y, eps: float = 0.01) -> np.ndarray:
@@ -240,7 +306,7 @@ def terrain_normal(params: np.ndarray, x, y, eps: float = 0.01) -> np.ndarray:
 
 def terrain_albedo(params: np.ndarray, x, y) -> np.ndarray:
     """Diffuse reflectance of the ground at (x, y): asphalt with lane markings, sidewalk, verge."""
-    t = unpack(params)
+    t = _cached_terrain(params)
     s, lat = road_coordinates(params, x, y)
     a = np.where(np.abs(lat) <= t.half_width, t.albedo_road, t.albedo_sidewalk)
     a = np.where(
@@ -257,6 +323,29 @@ def terrain_albedo(params: np.ndarray, x, y) -> np.ndarray:
     return np.clip(a + texture, 0.0, 1.0)
 
 
+def _first_reaching(phi: np.ndarray, levels: np.ndarray) -> np.ndarray:
+    """(L, A) int64: for each ascending level l and row a of the non-decreasing ``phi`` (A, J),
+    the first j with ``phi[a, j] >= levels[l]`` (J if none): one sorted search per row."""
+    first = np.empty((len(phi), len(levels)), np.int64)
+    for row, out in zip(phi, first, strict=True):
+        out[:] = row.searchsorted(levels)
+    return np.ascontiguousarray(first.T)
+
+
+@functools.lru_cache(maxsize=4)
+def _profile_points(azimuths_bytes: bytes, max_range: float, num_samples: int) -> tuple:
+    """:func:`cast_terrain`'s profile samples for float64 column azimuths given as bytes
+    (cached: the same for every frame): ranges rho (J,), cos and sin of the azimuths (A,) and the
+    sample points x, y (A, J), read-only."""
+    azimuths = np.frombuffer(azimuths_bytes, np.float64)
+    rho = np.geomspace(1.5, max_range * 1.05, num_samples)
+    ca, sa = np.cos(azimuths), np.sin(azimuths)
+    points = (rho, ca, sa, rho[None, :] * ca[:, None], rho[None, :] * sa[:, None])
+    for a in points:
+        a.setflags(write=False)
+    return points
+
+
 def cast_terrain(
     params: np.ndarray, grid: RayGrid, max_range: float, num_samples: int = 160, refine: int = 5
 ) -> np.ndarray:
@@ -265,31 +354,22 @@ def cast_terrain(
     Every column shares one azimuth, so the ground along it is a profile ``h(rho)`` of horizontal
     distance. A beam of elevation ``e`` is above the ground at ``rho`` while ``e > atan2(h, rho)``;
     it first meets the ground at the first sample where the running maximum of ``atan2(h, rho)``
-    reaches ``e`` (a binary search on that monotone curve). The crossing is then refined inside
+    reaches ``e`` (a sorted search on that monotone curve). The crossing is then refined inside
     the bracketing sample interval by false position (Illinois) on the true height function.
     """
-    rho = np.geomspace(1.5, max_range * 1.05, num_samples)  # (J,)
-    ca, sa = np.cos(grid.azimuths), np.sin(grid.azimuths)  # (A,)
-    h = terrain_height(params, rho[None, :] * ca[:, None], rho[None, :] * sa[:, None])  # (A, J)
+    rho, ca, sa, profile_x, profile_y = _profile_points(
+        np.asarray(grid.azimuths, np.float64).tobytes(), float(max_range), int(num_samples)
+    )
+    h = terrain_height(params, profile_x, profile_y)  # (A, J)
     phi = np.maximum.accumulate(np.arctan2(h, rho[None, :]), axis=1)  # (A, J) non-decreasing
     el = grid.elevations  # (R,)
     num_rows, num_cols = len(el), len(ca)
-    # first j with phi[a, j] >= el[r]: binary search, all rays at once
-    lo = np.zeros((num_rows, num_cols), np.int64)
-    hi = np.full((num_rows, num_cols), num_samples, np.int64)
-    col = np.broadcast_to(np.arange(num_cols)[None], lo.shape)
-    target = np.broadcast_to(el[:, None], lo.shape)
-    while np.any(lo < hi):
-        mid = (lo + hi) // 2
-        active = lo < hi
-        below = phi[col, np.minimum(mid, num_samples - 1)] < target
-        lo = np.where(active & below, mid + 1, lo)
-        hi = np.where(active & ~below, mid, hi)
+    lo = _first_reaching(phi, el)  # (R, A)
     found = (lo < num_samples) & (lo > 0)
     rr, cc = np.nonzero(found)
     j = lo[rr, cc]
     a, b = rho[j - 1], rho[j]
-    tan_e = np.tan(el[rr])
+    tan_e = np.tan(el)[rr]
     cx, sx = ca[cc], sa[cc]
     # f = rho tan(e) - h(rho): f(a) > 0 >= f(b) from the profile samples; Illinois false position
     fa = a * tan_e - h[cc, j - 1]
@@ -306,6 +386,6 @@ def cast_terrain(
         kept = np.where(above, 1, -1).astype(np.int8)
     rho_hit = a + fa / (fa - fb) * (b - a)
     t = np.full((num_rows, num_cols), np.inf)
-    t[rr, cc] = rho_hit / np.cos(el[rr])
+    t[rr, cc] = rho_hit / np.cos(el)[rr]
     t[t > max_range] = np.inf
     return t
