@@ -396,6 +396,7 @@ def test_jit_equals_no_jit_and_vmap():
 
 
 PAD = 131072  # one padded scan size, so each fit compiles once for all frames
+MAX_BOXES = 64  # box centres per frame, padded
 
 
 def _padded(points):
@@ -415,7 +416,10 @@ def _box_errors(root, fit_fn, max_range=50.0):
         boxes = labels_to_boxes(labels, frame.calib)
         boxes = boxes[np.hypot(boxes[:, 0], boxes[:, 1]) <= max_range]
         model = fit_fn(*_padded(frame.points))
-        h = np.asarray(ground.ground_height(model, boxes[:, :2].astype(np.float32)))
+        # queries padded to one length: each new shape would compile ground_height's ops again
+        xy = np.zeros((MAX_BOXES, 2), np.float32)
+        xy[: len(boxes)] = boxes[:, :2]
+        h = np.asarray(ground.ground_height(model, xy))[: len(boxes)]
         errs.append(h - box_bottom_z(boxes))
     return np.concatenate(errs)
 
