@@ -269,6 +269,18 @@ def _intersect_polys(rows, dirs_list, blocks, num_rays, o) -> np.ndarray:
     return np.where(hit, t_in, np.inf)
 
 
+def _ray_quadratic(d, w, qc, blocks, per_ray):
+    """(qa, qb, disc) (N,) of the quadratic qa t^2 + qb t + qc_i of each ray: qa = d . d,
+    qb = 2 d . w_i (each primitive's product on its own rays, ``blocks``, as when cast alone) and
+    the discriminant. d: (N, 3) ray terms, w: (P, 3), qc: (P,) per primitive; per_ray: (N,)."""
+    qa = np.einsum("ij,ij->i", d, d)
+    two_d = 2 * d
+    qb = np.empty(len(per_ray))
+    for i, block in enumerate(blocks):
+        qb[block] = two_d[block] @ w[i]
+    return qa, qb, qb * qb - 4 * qa * qc[per_ray]
+
+
 def _intersect_cylinders(rows, dirs_list, blocks, per_ray, o) -> np.ndarray:
     # per primitive: centre c, unit axis a, radius r, half length hl; w = o - c
     prims = np.stack(rows)
@@ -283,12 +295,7 @@ def _intersect_cylinders(rows, dirs_list, blocks, per_ray, o) -> np.ndarray:
         qc[i] = w_perp[i] @ w_perp[i] - r[i] * r[i]
     dirs = np.concatenate(dirs_list)
     d_perp = dirs - d_par[:, None] * a[per_ray]
-    qa = np.einsum("ij,ij->i", d_perp, d_perp)
-    two_d_perp = 2 * d_perp
-    qb = np.empty(len(per_ray))
-    for i, block in enumerate(blocks):
-        qb[block] = two_d_perp[block] @ w_perp[i]
-    disc = qb * qb - 4 * qa * qc[per_ray]
+    qa, qb, disc = _ray_quadratic(d_perp, w_perp, qc, blocks, per_ray)
     w_par, hl, radius_sq = w_par[per_ray], hl[per_ray], (r * r)[per_ray]
     best = np.full(len(per_ray), np.inf)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -319,12 +326,7 @@ def _intersect_ellipsoids(rows, dirs_list, blocks, per_ray, o) -> np.ndarray:
         dl[block] = dirs @ rot
         qc[i] = wl[i] @ wl[i] - 1
     dl /= prims[per_ray, 12:15]
-    qa = np.einsum("ij,ij->i", dl, dl)
-    two_dl = 2 * dl
-    qb = np.empty(len(per_ray))
-    for i, block in enumerate(blocks):
-        qb[block] = two_dl[block] @ wl[i]
-    disc = qb * qb - 4 * qa * qc[per_ray]
+    qa, qb, disc = _ray_quadratic(dl, wl, qc, blocks, per_ray)
     with np.errstate(invalid="ignore"):
         t = (-qb - np.sqrt(disc)) / (2 * qa)
     return np.where((disc >= 0) & (t > _EPS), t, np.inf)
