@@ -47,8 +47,10 @@ def _script(workdir: Path, cache: Path, epochs: int) -> list[str]:
 
 
 def _epochs_logged(workdir: Path) -> int:
-    path = workdir / "metrics.jsonl"
-    return len(path.read_text().splitlines()) if path.is_file() else 0
+    try:
+        return len((workdir / "metrics.jsonl").read_text().splitlines())
+    except FileNotFoundError:  # not written yet, or just removed by a run starting afresh
+        return 0
 
 
 def test_sigkill_anywhere_then_rerun_equals_uninterrupted(tmp_path):
