@@ -81,6 +81,7 @@ from occjax.occlusion import (
     ray_pool,
 )
 from occjax.sampling import sample_masked
+from occjax.xla_cpu import jit
 
 SAMPLE_MODES = ("raw", "occ", "occ_self", "occ_obstacle", "box_fill")
 
@@ -275,7 +276,16 @@ def _object_config(bounds: OcclusionConfig, rays: int, occluded: int) -> Occlusi
     )
 
 
-@functools.partial(jax.jit, static_argnames=("ground_config", "ground_method"))
+# The programs the host-side functions below run, compiled with occjax's compiler options
+# (``occjax.xla_cpu.jit``: about half the compile time on CPU, the same results). The public
+# stages stay plain ``jax.jit`` so that they nest in a caller's jit (JAX takes compiler
+# options on top-level programs only); these wrap them, one program each as before.
+_candidate_rays = jit(candidate_rays, static_argnames=("config",))
+_ray_pool = jit(ray_pool, static_argnames=("config",))
+_pack_objects = jit(pack_objects, static_argnames=("config",))
+
+
+@functools.partial(jit, static_argnames=("ground_config", "ground_method"))
 def _ground(scan_xyz, scan_mask, key, *, ground_config, ground_method):
     """The scan's ground; the frame key's first split seeds the RANSAC plane."""
     ground_key, _ = jax.random.split(key)
@@ -356,18 +366,18 @@ def occlude_frame(
     for start, stop in box_groups(m):
         # every group has BOX_GROUP rows, so the scan-level stages compile once per pool rung
         group, group_mask = pad_boxes(boxes[start:stop], BOX_GROUP)
-        cand = candidate_rays(
+        cand = _candidate_rays(
             scan.points, scan.mask, group, group_mask, _candidate_config(bounds)
         )
         pool_config = pool_capacities(bounds, int(jax.device_get(cand.n_candidates)))
         pool_rays.append(pool_config.max_pool_rays)
-        pool = ray_pool(
+        pool = _ray_pool(
             scan.points, scan.mask, group, group_mask, ground, cand, _pool_config(pool_config)
         )
         host = jax.device_get(pool)
         n_rays, n_steps = host.n_rays[: stop - start], host.n_steps[: stop - start]
         for rows, count, rays, occluded in object_chunks(bounds, n_rays, n_steps):
-            objects = pack_objects(
+            objects = _pack_objects(
                 chunk_rays(host, rows, rays), config=_object_config(bounds, rays, occluded)
             )
             chunks.append(
@@ -464,6 +474,9 @@ def sample_objects(
     return out
 
 
+_sample_objects = jit(sample_objects, static_argnames=("num_points", "occluded_fraction"))
+
+
 def empty_samples(num_points: int) -> dict[str, np.ndarray]:
     """The per-mode sample arrays of a frame without objects."""
     out = {}
@@ -502,7 +515,7 @@ def process_frame(frame: Frame, settings: FrameSettings) -> dict[str, np.ndarray
     per_chunk = []
     for chunk in occ.chunks:  # samples of each chunk of the object stage, box numbers as keys
         obj = chunk.objects
-        samples = sample_objects(
+        samples = _sample_objects(
             obj,
             out["box"][chunk.rows],
             np.arange(len(chunk.rows)) < chunk.count,

@@ -28,6 +28,7 @@ from occjax.checkpoints import Checkpoints
 from occjax.data.kitti import Frame, load_frame, read_labels
 from occjax.datasets import frame_settings
 from occjax.frame import process_frame
+from occjax.xla_cpu import jit
 
 
 class Trained(NamedTuple):
@@ -65,7 +66,7 @@ def load_trained(workdir: str | Path) -> Trained:
         ckpt.close()
     if restored is None:
         raise FileNotFoundError(f"{workdir}/checkpoints has no checkpoint")
-    eval_fn = jax.jit(train.make_eval_step(model_def))
+    eval_fn = jit(train.make_eval_step(model_def))
     return Trained(config, eval_fn, restored[0], input_pipeline.input_mode(config.input),
                    metrics.run_class_names(int(config.data.num_classes)))
 

@@ -68,6 +68,7 @@ from occjax.parallel import (
     train_shards,
 )
 from occjax.workdir import WorkdirLock, check_workdir_config, read_metrics
+from occjax.xla_cpu import jit
 
 # ------------------------------------------------------------------------------- model and state
 
@@ -245,16 +246,17 @@ def make_eval_step(model_def: ModelDef) -> Callable:
 def compile_steps(
     mesh: Mesh, train_step: Callable, eval_step: Callable
 ) -> tuple[Callable, Callable]:
-    """jit-compiled steps: batch sharded over 'data', state and rng replicated, state donated."""
+    """jit-compiled steps (``occjax.xla_cpu.jit``): batch sharded over 'data', state and rng
+    replicated, state donated."""
     replicated = NamedSharding(mesh, PartitionSpec())
     batched = NamedSharding(mesh, PartitionSpec("data"))
-    train = jax.jit(
+    train = jit(
         train_step,
         in_shardings=(replicated, batched, replicated),
         out_shardings=(replicated, replicated),
         donate_argnums=(0,),
     )
-    evaluate = jax.jit(eval_step, in_shardings=(replicated, batched), out_shardings=replicated)
+    evaluate = jit(eval_step, in_shardings=(replicated, batched), out_shardings=replicated)
     return train, evaluate
 
 

@@ -1,13 +1,74 @@
-"""Array primitives that XLA:CPU compiles slowly in their plain form, rewritten to be fast.
+"""XLA:CPU specifics: how occjax's programs are compiled, and array primitives that XLA:CPU
+compiles slowly in their plain form, rewritten to be fast.
 
-Used by the ground and occlusion kernels; each gives exactly the result of the plain form
+:func:`jit` is ``jax.jit`` with :data:`CPU_COMPILER_OPTIONS` where the default backend is the
+CPU: the top-level programs occjax runs (the per-frame stages of ``occjax.frame``, the train and
+eval steps) are compiled through it; the public kernels stay plain ``jax.jit`` so that they nest
+in a caller's jit (JAX accepts compiler options on top-level programs only). The primitives are
+used by the ground and occlusion kernels; each gives exactly the result of the plain form
 (tests/test_xla_cpu.py checks them against NumPy).
 """
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+from typing import Any
+
 import jax
 import jax.numpy as jnp
+
+# XLA:CPU's loop emitters (those before its MLIR fusion emitters) at LLVM -O2 (of 3): on this
+# project's programs about half the compile time on 2 cores, the same results as the default
+# compilation (equal to rounding in general: a fused value recomputed in a consumer may round
+# differently; bit for bit on the samples of the real frames and the synthetic cache, and the
+# same train losses, experiments/README.md) and about the same run time (the pool and packing
+# programs ~1-2 ms a frame slower, the ground, candidates and samples as fast). Either option
+# alone gains less; -O1 changed bits. CPU only: elsewhere XLA's defaults.
+CPU_COMPILER_OPTIONS: dict[str, Any] = {
+    "xla_cpu_use_fusion_emitters": False,
+    "xla_backend_optimization_level": 2,
+}
+
+
+def compiler_options(backend: str | None = None) -> dict[str, Any] | None:
+    """The compiler options of occjax's programs on ``backend`` (default: JAX's default)."""
+    backend = jax.default_backend() if backend is None else backend
+    return dict(CPU_COMPILER_OPTIONS) if backend == "cpu" else None
+
+
+class _BackendJit:
+    """``jax.jit(fun, **kwargs)`` with :func:`compiler_options`, built on first use (so that
+    importing occjax does not start a backend, e.g. before ``jax.distributed.initialize``).
+    A top-level program: called inside another jit, JAX raises (use the plain function)."""
+
+    def __init__(self, fun: Callable, kwargs: dict[str, Any]):
+        functools.update_wrapper(self, fun)
+        self._fun, self._kwargs, self._jitted = fun, kwargs, None
+
+    def _compiled(self):
+        if self._jitted is None:
+            self._jitted = jax.jit(
+                self._fun, compiler_options=compiler_options(), **self._kwargs
+            )
+        return self._jitted
+
+    def __call__(self, *args, **kwargs):
+        return self._compiled()(*args, **kwargs)
+
+    def __getattr__(self, name: str):  # lower, trace, eval_shape, clear_cache, ...
+        return getattr(self._compiled(), name)
+
+
+def jit(fun: Callable | None = None, **kwargs):
+    """``jax.jit`` (same keyword arguments) of a top-level program, compiled with occjax's
+    :func:`compiler_options`; as ``jit(f, ...)`` or ``@functools.partial(jit, ...)``. ``fun`` may
+    itself be jitted (it is then inlined into this program)."""
+    if fun is None:
+        return functools.partial(jit, **kwargs)
+    if "compiler_options" in kwargs:
+        raise TypeError("occjax.xla_cpu.jit sets compiler_options itself; use jax.jit")
+    return _BackendJit(fun, kwargs)
 
 
 def cumsum(x, axis: int = -1, block: int = 16):

@@ -1,4 +1,5 @@
-"""occjax.xla_cpu: the fast forms give exactly the plain results (NumPy references)."""
+"""occjax.xla_cpu: the fast forms give exactly the plain results (NumPy references); its jit
+compiles with the CPU options and gives the default compilation's results."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from occjax import xla_cpu
 from occjax.xla_cpu import any_rows, cumsum, first_true, materialize, min_cols
 
 
@@ -46,3 +48,50 @@ def test_materialize_is_the_identity():
     out = jax.jit(lambda t: materialize(t, jnp.int32(3)))(tree)
     for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(tree), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def _mixed_ops(x, w, key):
+    """The kinds of operation occjax's programs are made of: elementwise transcendentals, a
+    matrix product, reductions over either axis, a cumulative sum, a sort, random bits."""
+    y = jnp.tanh(x @ w) + jnp.exp(-x[:, :1] ** 2) * jnp.log1p(jnp.abs(x[:, 1:2]))
+    y = y + jnp.sqrt(jnp.abs(jnp.sin(3.0 * x[:, 2:3]))) - jax.scipy.special.erf(x[:, 3:4])
+    u = jax.random.uniform(key, y.shape)
+    return {
+        "y": y,
+        "rows": y.max(axis=0) - y.min(axis=0),
+        "cols": jnp.mean(y * u, axis=1),
+        "sorted": jnp.sort(y[:, 0]),
+        "count": cumsum((y[:, 0] > 0).astype(jnp.int32)),
+    }
+
+
+def test_jit_with_cpu_options_gives_the_default_compilations_results():
+    """Equal to float rounding, integers exactly. Not bit for bit in general: XLA recomputes a
+    fused value inside a consumer (here the sort's input) and the two emitters may round that
+    copy differently (1 ulp seen); the occlusion tests compare ``occlude_frame`` (these options)
+    with ``occlude_scan`` (the defaults) on real frames."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(257, 4)).astype(np.float32)
+    w = rng.normal(size=(4, 33)).astype(np.float32)
+    key = jax.random.key(3)
+    plain = jax.jit(_mixed_ops)(x, w, key)
+    fast = xla_cpu.jit(_mixed_ops)(x, w, key)
+    np.testing.assert_array_equal(np.asarray(fast["count"]), np.asarray(plain["count"]))
+    for name in ("y", "rows", "cols", "sorted"):
+        np.testing.assert_allclose(np.asarray(fast[name]), np.asarray(plain[name]),
+                                   rtol=1e-6, atol=1e-7, err_msg=name)
+    # jitted functions may be wrapped (their program inlined); static arguments pass through
+    scaled = xla_cpu.jit(jax.jit(lambda v, k: v * k, static_argnums=1), static_argnums=1)
+    np.testing.assert_array_equal(np.asarray(scaled(x, 3)), x * np.float32(3))
+    lowered = xla_cpu.jit(_mixed_ops).lower(x, w, key)  # jax.jit's methods are forwarded
+    np.testing.assert_array_equal(np.asarray(lowered.compile()(x, w, key)["y"]), fast["y"])
+
+
+def test_jit_options_are_cpu_only_and_top_level_only():
+    assert xla_cpu.compiler_options("cpu") == xla_cpu.CPU_COMPILER_OPTIONS
+    assert xla_cpu.compiler_options("gpu") is None and xla_cpu.compiler_options("tpu") is None
+    with pytest.raises(TypeError, match="compiler_options"):
+        xla_cpu.jit(jnp.sin, compiler_options={})
+    inner = xla_cpu.jit(jnp.sin)
+    with pytest.raises(ValueError, match="top-level"):  # JAX's rule: options on the outer jit only
+        jax.jit(lambda v: inner(v) + 1.0)(np.ones(3, np.float32))

@@ -166,6 +166,8 @@ def matmul_peak_gflops(spec: dict[str, Any] | None, seconds: float = 1.0) -> flo
     import jax
     import jax.numpy as jnp
 
+    from occjax.xla_cpu import jit
+
     if spec is None:
         return float("nan")
     dims = ((spec["lhs_contract"], spec["rhs_contract"]), (spec["lhs_batch"], spec["rhs_batch"]))
@@ -176,7 +178,8 @@ def matmul_peak_gflops(spec: dict[str, Any] | None, seconds: float = 1.0) -> flo
     k1, k2 = jax.random.split(jax.random.key(0))
     lhs = jax.random.normal(k1, spec["lhs"], jnp.float32).astype(lhs_dtype)
     rhs = jax.random.normal(k2, spec["rhs"], jnp.float32).astype(rhs_dtype)
-    dot = jax.jit(lambda a, b: jax.lax.dot_general(a, b, dims, preferred_element_type=out_dtype))
+    # compiled as occjax compiles the train step (occjax.xla_cpu.jit)
+    dot = jit(lambda a, b: jax.lax.dot_general(a, b, dims, preferred_element_type=out_dtype))
     jax.block_until_ready(dot(lhs, rhs))
     best, t_end = float("inf"), time.perf_counter() + seconds
     reps = 1
@@ -307,6 +310,7 @@ class DgcnnRunner:
 
         from occjax import input_pipeline
         from occjax.models.dgcnn import DGCNN
+        from occjax.xla_cpu import jit
 
         key = jax.random.key(0)
         model = DGCNN(
@@ -353,7 +357,7 @@ class DgcnnRunner:
         self.rng = jax.random.key(1)
         self.batch = jax.device_put({"points": pts, "mask": mask, "labels": labels})
         self.eval_batch = jax.device_put({"points": pts, "mask": mask})
-        self._compile(jax.jit(train_step, donate_argnums=(0,)), jax.jit(eval_step))
+        self._compile(jit(train_step, donate_argnums=(0,)), jit(eval_step))
         self.jax = jax
         self.device = str(jax.devices()[0].device_kind)
         self.last_loss = float("nan")
