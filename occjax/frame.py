@@ -277,9 +277,10 @@ def _object_config(bounds: OcclusionConfig, rays: int, occluded: int) -> Occlusi
 
 
 # The programs the host-side functions below run, compiled with occjax's compiler options
-# (``occjax.xla_cpu.jit``: about half the compile time on CPU, the same results). The public
-# stages stay plain ``jax.jit`` so that they nest in a caller's jit (JAX takes compiler
-# options on top-level programs only); these wrap them, one program each as before.
+# (``occjax.xla_cpu.jit``: about half the compile time on CPU; the same results to rounding, bit
+# for bit on the cached samples checked, experiments/README.md). The public stages stay plain
+# ``jax.jit`` so that they nest in a caller's jit (JAX takes compiler options on top-level
+# programs only); these wrap them, one program each as before.
 _candidate_rays = jit(candidate_rays, static_argnames=("config",))
 _ray_pool = jit(ray_pool, static_argnames=("config",))
 _pack_objects = jit(pack_objects, static_argnames=("config",))
