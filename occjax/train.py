@@ -91,15 +91,23 @@ def split_model(model: nnx.Module) -> tuple[ModelDef, Any, Any]:
 
 
 def build_model(config: ml_collections.ConfigDict, key: jax.Array) -> tuple[ModelDef, Any, Any]:
-    """The config's network (``model.*``, ``input``, ``data.num_classes``), split."""
+    """The config's network (``model.*``, ``input``, ``data.num_classes``), split.
+
+    The initialisation runs as one compiled program (op by op it compiles every operation on
+    its own: ~6 s of a fresh process for PointNet on 2 CPU cores)."""
     mode = input_pipeline.input_mode(config.input)
-    model = make_model(
-        config.model,
-        input_dim=mode.channels,
-        num_classes=int(config.data.num_classes),
-        global_dim=mode.global_dim,
-        key=key,
-    )
+
+    def create(key):
+        return make_model(
+            config.model,
+            input_dim=mode.channels,
+            num_classes=int(config.data.num_classes),
+            global_dim=mode.global_dim,
+            key=key,
+        )
+
+    graphdef, _ = nnx.split(nnx.eval_shape(create, key))
+    model = nnx.merge(graphdef, jit(lambda k: nnx.state(create(k)))(key))
     return split_model(model)
 
 
