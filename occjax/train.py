@@ -106,9 +106,7 @@ def build_model(config: ml_collections.ConfigDict, key: jax.Array) -> tuple[Mode
             key=key,
         )
 
-    graphdef, _ = nnx.split(nnx.eval_shape(create, key))
-    model = nnx.merge(graphdef, jit(lambda k: nnx.state(create(k)))(key))
-    return split_model(model)
+    return split_model(nnx.merge(*jit(lambda k: nnx.split(create(k)))(key)))
 
 
 def learning_rate_schedule(train_config: ml_collections.ConfigDict) -> optax.Schedule:

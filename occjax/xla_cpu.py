@@ -19,12 +19,12 @@ import jax
 import jax.numpy as jnp
 
 # XLA:CPU's loop emitters (those before its MLIR fusion emitters) at LLVM -O2 (of 3): on this
-# project's programs about half the compile time on 2 cores, the same results as the default
-# compilation (equal to rounding in general: a fused value recomputed in a consumer may round
-# differently; bit for bit on the samples of the real frames and the synthetic cache, and the
-# same train losses, experiments/README.md) and about the same run time (the pool and packing
-# programs ~1-2 ms a frame slower, the ground, candidates and samples as fast). Either option
-# alone gains less; -O1 changed bits. CPU only: elsewhere XLA's defaults.
+# project's programs about half the compile time on 2 cores and the same results as the default
+# compilation to rounding (a fused value recomputed in a consumer may round differently): bit
+# for bit on the samples of the real frames and the synthetic cache; the train step's rounding
+# differs, so losses move in the last digits (experiments/README.md). Run time: the ground,
+# candidates and samples as fast, the pool and packing ~4-6 ms a synthetic frame slower
+# together. Either option alone gains less; -O1 changed bits. CPU only: elsewhere XLA's defaults.
 CPU_COMPILER_OPTIONS: dict[str, Any] = {
     "xla_cpu_use_fusion_emitters": False,
     "xla_backend_optimization_level": 2,
@@ -57,6 +57,8 @@ class _BackendJit:
         return self._compiled()(*args, **kwargs)
 
     def __getattr__(self, name: str):  # lower, trace, eval_shape, clear_cache, ...
+        if name.startswith("_"):  # own fields not set yet (e.g. a copy): no recursion
+            raise AttributeError(name)
         return getattr(self._compiled(), name)
 
 

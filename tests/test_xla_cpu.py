@@ -1,5 +1,6 @@
 """occjax.xla_cpu: the fast forms give exactly the plain results (NumPy references); its jit
-compiles with the CPU options and gives the default compilation's results."""
+picks the CPU options on the CPU only and gives the default compilation's results (that the
+options reach XLA is not visible through JAX's public API; the compile times are benchmarks')."""
 
 from __future__ import annotations
 
