@@ -80,7 +80,7 @@ from occjax.occlusion import (
     pack_objects,
     ray_pool,
 )
-from occjax.sampling import sample_masked
+from occjax.sampling import sample_modes
 from occjax.xla_cpu import jit
 
 SAMPLE_MODES = ("raw", "occ", "occ_self", "occ_obstacle", "box_fill")
@@ -413,7 +413,7 @@ def _uniform_in_boxes(key, boxes, shape):
     return jnp.stack([x, y, local[..., 2]], axis=-1) + boxes[:, None, :3]
 
 
-@functools.partial(jax.jit, static_argnames=("num_points", "occluded_fraction"))
+@functools.partial(jax.jit, static_argnames=("num_points", "occluded_fraction", "ray_slots"))
 def sample_objects(
     objects: OccludedObject,
     boxes,
@@ -423,6 +423,7 @@ def sample_objects(
     num_points: int,
     occluded_fraction: float,
     index=None,
+    ray_slots: int | None = None,
 ) -> dict[str, jax.Array]:
     """One sample of ``num_points`` points per object and mode (see the module docstring).
 
@@ -431,6 +432,10 @@ def sample_objects(
       key: the frame key; object i uses ``fold_in(split(key)[1], index[i])``.
       index: (M,) int32 each row's box number in its frame (default ``arange(M)``; a chunk of
         the object stage passes its rows).
+      ray_slots: static, optional: the objects' ray slots R (``max_rays_per_object`` of the
+        program that packed them; its measured points lie in slots ``[0, R)``, its occluded
+        ones after). The same samples; the measured side is drawn over those slots only
+        (``occjax.sampling.sample_modes``).
     Returns:
       ``points_<mode>`` (M, P, 4) f32 (x, y, z velodyne frame m, o) and ``mask_<mode>`` (M, P)
       bool for every mode of SAMPLE_MODES.
@@ -446,18 +451,18 @@ def sample_objects(
         "occ_self": measured | (objects.mask & (objects.source == SOURCE_SELF)),
         "occ_obstacle": measured | (objects.mask & (objects.source == SOURCE_OBSTACLE)),
     }
-    # one sampler vmapped over the modes (the same keys, masks and occluded fraction per mode):
-    # the same numbers as a sampler per mode, and a quarter of the program to compile
+    # the modes of an object share its key: one sampler over the stacked masks draws its random
+    # scores once for all modes (sample_modes: the same numbers as a sampler per mode)
     names = tuple(masks)
     fractions = jnp.array(
         [0.0 if mode == "raw" else occluded_fraction for mode in names], jnp.float32
     )
     per_object = jax.vmap(
-        lambda k, p, m, f: sample_masked(k, p, m, num_points, f), in_axes=(0, 0, 0, None)
+        lambda k, p, m: sample_modes(k, p, m, num_points, fractions, measured_rows=ray_slots),
+        in_axes=(0, 0, 1),
     )
-    pts, ok = jax.vmap(per_object, in_axes=(None, None, 0, 0))(
-        keys, objects.points, jnp.stack([masks[mode] for mode in names]), fractions
-    )
+    pts, ok = per_object(keys, objects.points, jnp.stack([masks[mode] for mode in names]))
+    pts, ok = jnp.moveaxis(pts, 1, 0), jnp.moveaxis(ok, 1, 0)  # (modes, M, P, ...)
     out = {}
     for i, mode in enumerate(names):
         out[f"points_{mode}"] = pts[i].astype(jnp.float32)
@@ -475,7 +480,9 @@ def sample_objects(
     return out
 
 
-_sample_objects = jit(sample_objects, static_argnames=("num_points", "occluded_fraction"))
+_sample_objects = jit(
+    sample_objects, static_argnames=("num_points", "occluded_fraction", "ray_slots")
+)
 
 
 def empty_samples(num_points: int) -> dict[str, np.ndarray]:
@@ -524,6 +531,7 @@ def process_frame(frame: Frame, settings: FrameSettings) -> dict[str, np.ndarray
             num_points=p,
             occluded_fraction=float(settings.occluded_fraction),
             index=chunk.rows,
+            ray_slots=chunk.capacities.max_rays_per_object,
         )
         counts = {
             "n_points": obj.n_measured,

@@ -25,6 +25,32 @@ def _shares(n_meas, n_occ, num_points: int, occluded_fraction):
     return take_meas, take_occ
 
 
+def _order(scores, ok, num_points: int):
+    """Row indices (num_points,) int32: the rows where ``ok`` (K,) holds first, in decreasing
+    order of their uniform ``scores`` (K,) (a Gumbel top-k: a uniformly random order), then
+    others; padded with 0 where K < num_points."""
+    size = min(num_points, scores.shape[0])
+    _, idx = jax.lax.top_k(jnp.where(ok, scores, -1.0), size)
+    if size < num_points:
+        idx = jnp.concatenate([idx, jnp.zeros((num_points - size,), idx.dtype)])
+    return idx
+
+
+def _assemble(k_fill, points, meas_idx, occ_idx, n_meas, n_occ, num_points, occluded_fraction):
+    """The sample from the two orders: ``take_meas`` measured draws, then ``take_occ`` occluded
+    ones, then repeats (uniform over the taken rows) where the object has too few."""
+    p = num_points
+    take_meas, take_occ = _shares(n_meas, n_occ, p, occluded_fraction)
+    i = jnp.arange(p)
+    first = jnp.where(i < take_meas, meas_idx[i], occ_idx[jnp.clip(i - take_meas, 0, p - 1)])
+    n_valid = take_meas + take_occ
+    # repeats (only when the object has fewer than p valid rows): uniform over the taken ones
+    rep = jax.random.randint(k_fill, (p,), 0, jnp.maximum(n_valid, 1))
+    idx = jnp.where(i < n_valid, first, first[rep])
+    out_mask = (i < n_valid) | ((n_valid > 0) & (i >= n_valid))
+    return jnp.where(out_mask[:, None], points[idx], 0), out_mask
+
+
 def sample_masked(key, points, mask, num_points: int, occluded_fraction):
     """Samples ``num_points`` rows of points (K, D) (column 3 = o flag) where mask (K,) holds.
 
@@ -36,28 +62,58 @@ def sample_masked(key, points, mask, num_points: int, occluded_fraction):
     mask = jnp.asarray(mask, bool)
     is_occ = points[:, 3] > 0.5
     meas_ok, occ_ok = mask & ~is_occ, mask & is_occ
-    n_meas, n_occ = jnp.sum(meas_ok), jnp.sum(occ_ok)
-    p = num_points
     k = points.shape[0]
-    size = min(p, k)
+    meas_idx = _order(jax.random.uniform(k_meas, (k,)), meas_ok, num_points)
+    occ_idx = _order(jax.random.uniform(k_occ, (k,)), occ_ok, num_points)
+    return _assemble(k_fill, points, meas_idx, occ_idx, jnp.sum(meas_ok), jnp.sum(occ_ok),
+                     num_points, occluded_fraction)
 
-    def top(key, ok):  # a uniformly random ordering of the valid rows first (Gumbel top-k)
-        score = jnp.where(ok, jax.random.uniform(key, (k,)), -1.0)
-        _, idx = jax.lax.top_k(score, size)
-        if size < p:
-            idx = jnp.concatenate([idx, jnp.zeros((p - size,), idx.dtype)])
-        return idx
 
-    meas_idx, occ_idx = top(k_meas, meas_ok), top(k_occ, occ_ok)
-    take_meas, take_occ = _shares(n_meas, n_occ, p, occluded_fraction)
-    i = jnp.arange(p)
-    first = jnp.where(i < take_meas, meas_idx[i], occ_idx[jnp.clip(i - take_meas, 0, p - 1)])
-    n_valid = take_meas + take_occ
-    # repeats (only when the object has fewer than p valid rows): uniform over the taken ones
-    rep = jax.random.randint(k_fill, (p,), 0, jnp.maximum(n_valid, 1))
-    idx = jnp.where(i < n_valid, first, first[rep])
-    out_mask = (i < n_valid) | ((n_valid > 0) & (i >= n_valid))
-    return jnp.where(out_mask[:, None], points[idx], 0), out_mask
+def sample_modes(key, points, masks, num_points: int, occluded_fractions,
+                 measured_rows: int | None = None):
+    """``sample_masked(key, points, masks[g], num_points, occluded_fractions[g])`` for every mask
+    g of masks (G, K) at once (the sample modes of one object share its key).
+
+    The same key gives every mask the same random scores, so they are drawn once for all G
+    (two draws of K instead of 2 G; the orders are still taken per mask): the same numbers as G
+    calls of ``sample_masked``.
+
+    Args:
+      key: PRNG key; points (K, D) f32 (column 3 = o flag); masks (G, K) bool;
+      occluded_fractions: (G,) f32 (may be traced).
+      measured_rows: static, optional: the measured rows (o = 0) all lie in rows
+        ``[0, measured_rows)`` and the occluded ones (o = 1) from it on (the layout of an
+        ``OccludedObject``, whose first ``max_rays_per_object`` slots hold its measured points):
+        each side is then ranked over its own rows only, and the measured scores are drawn for
+        those rows only. The result is the same (a row's score does not depend on how many are
+        drawn with JAX's default ``jax_threefry_partitionable``; without it, another uniform
+        sample) as long as the layout holds; measured rows beyond it would never be drawn.
+    Returns:
+      (points (G, num_points, D), mask (G, num_points) bool).
+    """
+    k_meas, k_occ, k_fill = jax.random.split(key, 3)
+    points = jnp.asarray(points)
+    masks = jnp.asarray(masks, bool)
+    k = points.shape[0]
+    r = k if measured_rows is None else min(int(measured_rows), k)
+    is_occ = points[:, 3] > 0.5
+    meas_ok, occ_ok = masks & ~is_occ, masks & is_occ  # (G, K)
+    meas_scores = jax.random.uniform(k_meas, (r,))
+    occ_scores = jax.random.uniform(k_occ, (k,))
+    def orders(scores, ok, start):  # (G, num_points) rows of each mask's side, ranked
+        if scores.shape[0] == 0:  # the side has no rows: nothing to draw from
+            return jnp.zeros((ok.shape[0], num_points), jnp.int32)
+        return start + jax.vmap(lambda o: _order(scores, o, num_points))(ok)
+
+    if measured_rows is None:
+        meas_idx, occ_idx = orders(meas_scores, meas_ok, 0), orders(occ_scores, occ_ok, 0)
+    else:  # each side ranked within its own rows, shifted back to rows of the object
+        meas_idx = orders(meas_scores, meas_ok[:, :r], 0)
+        occ_idx = orders(occ_scores[r:], occ_ok[:, r:], r)
+    per_mask = lambda mi, oi, nm, no, f: _assemble(  # noqa: E731
+        k_fill, points, mi, oi, nm, no, num_points, f)
+    return jax.vmap(per_mask)(meas_idx, occ_idx, meas_ok.sum(axis=1), occ_ok.sum(axis=1),
+                              jnp.asarray(occluded_fractions, jnp.float32))
 
 
 def sample_points(key, obj, num_points: int, occluded_fraction=0.5):

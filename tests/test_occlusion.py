@@ -38,6 +38,7 @@ from occjax.frame import (
 )
 from occjax.ground import PlaneGround, ground_height
 from occjax.occlusion import (
+    SOURCE_MEASURED,
     SOURCE_OBSTACLE,
     SOURCE_SELF,
     BoxRays,
@@ -50,7 +51,7 @@ from occjax.occlusion import (
     ray_pool,
     ray_stops,
 )
-from occjax.sampling import sample_points
+from occjax.sampling import sample_masked, sample_modes, sample_points
 
 CFG = OcclusionConfig()
 SETTINGS = FrameSettings()
@@ -488,3 +489,30 @@ def test_sampler_shares_fill_replacement_and_empty():
     keys = jax.random.split(key, 3)
     vp, vm = jax.vmap(lambda k: sample_points(k, obj, 64, 0.5))(keys)
     assert vp.shape == (3, 64, 4) and np.asarray(vm).all()
+
+
+def test_sample_modes_equals_sample_masked_per_mask():
+    """The sampler of every mode at once (one draw of scores for all masks; each side ranked
+    over its own rows with ``measured_rows``) gives exactly ``sample_masked`` per mask: masks of
+    every source, one with fewer valid points than drawn (repeats), one empty."""
+    pts, box, ground = scene()
+    obj = occlude_object(pts, None, box, ground, SMALL)
+    points, mask, source = obj.points, np.asarray(obj.mask), np.asarray(obj.source)
+    measured = mask & (source == SOURCE_MEASURED)
+    few = measured & (np.cumsum(measured) <= 20) | (mask & (source == SOURCE_SELF)
+                                                    & (np.cumsum(source == SOURCE_SELF) <= 5))
+    masks = np.stack([measured, mask, measured | (mask & (source == SOURCE_SELF)),
+                      measured | (mask & (source == SOURCE_OBSTACLE)), few, np.zeros_like(mask)])
+    assert few.sum() == 25 and (mask & (source == SOURCE_OBSTACLE)).any()
+    fractions = np.array([0.0, 0.5, 0.25, 0.75, 0.5, 0.5], np.float32)
+    ray_slots = SMALL.max_rays_per_object
+    assert not (mask[ray_slots:] & (source[ray_slots:] == SOURCE_MEASURED)).any()  # the layout
+    for num, key in ((64, jax.random.key(3)), (300, jax.random.key(4))):
+        want = [sample_masked(key, points, m, num, f) for m, f in zip(masks, fractions)]
+        want_p = np.stack([np.asarray(p) for p, _ in want])
+        want_m = np.stack([np.asarray(m) for _, m in want])
+        assert want_m[4].all() and not want_m[5].any()  # repeats, and the empty mask
+        for rows in (None, ray_slots):
+            got_p, got_m = sample_modes(key, points, masks, num, fractions, measured_rows=rows)
+            np.testing.assert_array_equal(np.asarray(got_m), want_m)
+            np.testing.assert_array_equal(np.asarray(got_p), want_p)
