@@ -508,7 +508,8 @@ def test_sample_modes_equals_sample_masked_per_mask():
     ray_slots = SMALL.max_rays_per_object
     assert not (mask[ray_slots:] & (source[ray_slots:] == SOURCE_MEASURED)).any()  # the layout
     for num, key in ((64, jax.random.key(3)), (300, jax.random.key(4))):
-        want = [sample_masked(key, points, m, num, f) for m, f in zip(masks, fractions)]
+        want = [sample_masked(key, points, m, num, f)
+                for m, f in zip(masks, fractions, strict=True)]
         want_p = np.stack([np.asarray(p) for p, _ in want])
         want_m = np.stack([np.asarray(m) for _, m in want])
         assert want_m[4].all() and not want_m[5].any()  # repeats, and the empty mask
