@@ -24,14 +24,16 @@ import io
 import json
 import os
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from occjax.data.classes import IGNORED, class_index
-from occjax.data.kitti import frame_paths, load_frame
+from occjax.data.kitti import Frame, frame_paths, load_frame
 from occjax.files import atomic_write_bytes, atomic_write_json
 from occjax.frame import SAMPLE_MODES, FrameSettings, process_frame
 
@@ -109,11 +111,21 @@ def cache_folder(root, split: str, settings: FrameSettings, cache_dir) -> Path:
     return folder
 
 
-def cached_frame(
-    folder: Path, root, split: str, frame_id: str, settings: FrameSettings
-) -> tuple[dict[str, np.ndarray], bool]:
-    """(arrays of one frame, whether they were computed now): read from ``folder`` when its
-    fingerprint matches the input files, else computed and written."""
+class FrameFiles(NamedTuple):
+    """The file work of one frame before its computation (:func:`read_frame`).
+
+    fingerprint: of its input files. arrays: its cached arrays where they are valid, else None.
+    frame: the loaded ``Frame`` where they are not (to compute), else None.
+    """
+
+    fingerprint: str
+    arrays: dict[str, np.ndarray] | None
+    frame: Frame | None
+
+
+def read_frame(folder: Path, root, split: str, frame_id: str) -> FrameFiles:
+    """Fingerprint the frame's files, read its cache file, and load the frame if the cache does
+    not hold it (valid: the fingerprint matches the input files and every field is there)."""
     path = folder / "frames" / f"{frame_id}.npz"
     fp = frame_fingerprint(root, split, frame_id)
     arrays = _load_npz(path) if path.is_file() else None
@@ -122,10 +134,30 @@ def cached_frame(
         and str(arrays.get("fingerprint")) == fp
         and set(PER_OBJECT) <= set(arrays)
     ):
-        return arrays, False
-    arrays = process_frame(load_frame(root, frame_id, split), settings)
-    arrays["fingerprint"] = np.array(fp)
-    _save_npz(path, arrays)
+        return FrameFiles(fp, arrays, None)
+    return FrameFiles(fp, None, load_frame(root, frame_id, split))
+
+
+def cached_frame(
+    folder: Path,
+    root,
+    split: str,
+    frame_id: str,
+    settings: FrameSettings,
+    files: FrameFiles | None = None,
+    write: Callable[[Path, dict[str, np.ndarray]], None] | None = None,
+) -> tuple[dict[str, np.ndarray], bool]:
+    """(arrays of one frame, whether they were computed now): read from ``folder`` when its
+    fingerprint matches the input files, else computed and written.
+
+    ``files``: the frame's :func:`read_frame`, where the caller read it ahead; ``write(path,
+    arrays)``: how the computed arrays are written (default: atomically, now)."""
+    files = read_frame(folder, root, split, frame_id) if files is None else files
+    if files.arrays is not None:
+        return files.arrays, False
+    arrays = process_frame(files.frame, settings)
+    arrays["fingerprint"] = np.array(files.fingerprint)
+    (_save_npz if write is None else write)(folder / "frames" / f"{frame_id}.npz", arrays)
     return arrays, True
 
 
@@ -155,11 +187,30 @@ def preprocess_frames(
     folder = cache_folder(root, split, settings, cache_dir)
     parts, computed = [], 0
     mine = list(frame_ids)[index::count]
-    for frame_id in tqdm(mine, desc=desc, unit="frame", disable=not progress):
-        arrays, fresh = cached_frame(folder, root, split, frame_id, settings)
-        computed += fresh
-        arrays["frame_id"] = np.full(arrays["index"].shape, frame_id, dtype="U16")
-        parts.append(arrays)
+    # The file work runs beside the computation: a reader thread fingerprints and loads the next
+    # frame, a writer thread writes the previous one (one write at a time, each atomic). On
+    # exit, even by an error, every write begun is finished (nothing computed is lost); an error
+    # of a frame's files or its write is raised at that frame, in order.
+    with ThreadPoolExecutor(1) as reader, ThreadPoolExecutor(1) as writer:
+        last_write = None
+
+        def write(path, arrays):
+            nonlocal last_write
+            if last_write is not None:
+                last_write.result()
+            last_write = writer.submit(_save_npz, path, dict(arrays))
+
+        ahead = reader.submit(read_frame, folder, root, split, mine[0]) if mine else None
+        for i, frame_id in enumerate(tqdm(mine, desc=desc, unit="frame", disable=not progress)):
+            files = ahead.result()
+            if i + 1 < len(mine):
+                ahead = reader.submit(read_frame, folder, root, split, mine[i + 1])
+            arrays, fresh = cached_frame(folder, root, split, frame_id, settings, files, write)
+            computed += fresh
+            arrays["frame_id"] = np.full(arrays["index"].shape, frame_id, dtype="U16")
+            parts.append(arrays)
+        if last_write is not None:
+            last_write.result()
     preprocess_frames.last_stats = {
         "computed": computed,
         "cached": len(mine) - computed,

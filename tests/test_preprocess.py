@@ -13,6 +13,7 @@ import pytest
 from occjax import preprocess
 from occjax.data import class_index, frame_objects, load_frame, points_in_boxes
 from occjax.data.classes import IGNORED
+from occjax.data.kitti import KittiFormatError
 from occjax.frame import SAMPLE_MODES, FrameSettings, frame_key, occlude_frame
 from occjax.reference import reference_counts
 
@@ -156,6 +157,48 @@ def test_interrupted_run_resumes_with_missing_frames_only(kitti_root, cached, tm
         "computed": 2, "cached": 1, "folder": str(tmp_path / folder.name)}
     for k in arrays:  # recomputed frames are identical (fixed per-object keys)
         np.testing.assert_array_equal(out[k], arrays[k], err_msg=k)
+
+
+def test_a_bad_file_or_a_failed_frame_loses_no_frame_before_it(kitti_root, cached, tmp_path,
+                                                             monkeypatch):
+    """The reader and writer threads beside the computation: a label file that does not parse
+    (read ahead) is raised at its frame, naming the file and line, after every earlier frame's
+    file is written; so is an error in a frame's computation. The files hold the frame's arrays
+    only (the frame_id added afterwards is not written), equal to those of a run without
+    the error."""
+    cache, _, _ = cached
+    clean = cache / preprocess.cache_key(kitti_root, "training", SETTINGS) / "frames"
+    root = _copy_root(kitti_root, tmp_path / "kitti", FRAMES)
+    label = root / "training" / "label_2" / f"{FRAMES[2]}.txt"
+    label.write_text(label.read_text() + "Car 0.00 0 -1.5 not-a-number\n")
+    bad_line = len(label.read_text().splitlines())
+    with pytest.raises(KittiFormatError, match=rf"{FRAMES[2]}\.txt:{bad_line}: expected 15 fields"):
+        preprocess.preprocess_frames(root, FRAMES, SETTINGS, cache_dir=tmp_path / "c",
+                                     progress=False)
+    (folder,) = (tmp_path / "c").iterdir()
+    written = sorted(p.name for p in (folder / "frames").glob("*.npz"))
+    assert written == [f"{fid}.npz" for fid in FRAMES[:2]]
+    for name in written:
+        with np.load(folder / "frames" / name) as got, np.load(clean / name) as want:
+            assert sorted(got.files) == sorted(want.files) and "frame_id" not in got.files
+            for k in want.files:
+                np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+
+    real = preprocess.process_frame
+
+    def fail_on_third(frame, settings):
+        if frame.frame_id == FRAMES[2]:
+            raise RuntimeError("computation failed")
+        return real(frame, settings)
+
+    shutil.rmtree(tmp_path / "c")
+    monkeypatch.setattr(preprocess, "process_frame", fail_on_third)
+    with pytest.raises(RuntimeError, match="computation failed"):
+        preprocess.preprocess_frames(kitti_root, FRAMES, SETTINGS, cache_dir=tmp_path / "c",
+                                     progress=False)
+    (folder,) = (tmp_path / "c").iterdir()
+    assert sorted(p.name for p in (folder / "frames").glob("*.npz")) == [
+        f"{fid}.npz" for fid in FRAMES[:2]]
 
 
 def test_shards_split_the_frames(kitti_root, cached):

@@ -5,11 +5,12 @@
 
 What is timed: ``occjax.preprocess.preprocess_frames`` of N frames into an empty temporary cache
 folder -- what ``make exp`` runs before training (per frame: read the files, fingerprint them,
-``occjax.frame.process_frame``, write the ``.npz``) -- with the per-frame settings of
-``--config`` (default ``kitti7_occ``, the config of ``make exp``). The measurement runs in a
-fresh subprocess with no persistent XLA compilation cache, so every program it needs is
-compiled there: this is the cost of a first run on a new machine (the data generation is not
-included).
+``occjax.frame.process_frame``, write the ``.npz``; the reading of the next frame and the
+writing of the previous one run in threads beside the computation) -- with the per-frame
+settings of ``--config`` (default ``kitti7_occ``, the config of ``make exp``). The measurement
+runs in a fresh subprocess with no persistent XLA compilation cache, so every program it needs
+is compiled there: this is the cost of a first run on a new machine (the data generation is
+not included).
 
 Data: ``--kitti ROOT`` (real KITTI, first N frames, default all), ``--synthetic DIR`` (a
 KITTI-format folder, e.g. one written by ``python -m occjax.synthetic``), or by default the
@@ -19,11 +20,11 @@ exp`` generates), written once to a temporary folder and reused by later runs.
 Keys of ``--json``: frames, objects, total_s (the whole ``preprocess_frames`` call), compile_s
 (tracing + lowering + XLA compilation, summed over the programs), programs (XLA programs
 compiled, counted by a ``jax.monitoring`` listener as in ``occjax.bench.occlusion``),
-ms_per_frame_steady (mean over the frames that compiled nothing; null if none),
-frames_per_s (frames /
-total_s, cold), and details: the programs and compile seconds by jitted function, the process's
-CPU seconds (cpu_s: less sensitive to other load on the machine than the wall-clock figures),
-the median steady frame, the machine's load average before and after.
+ms_per_frame_steady (mean over the frames that compiled nothing of ``cached_frame``, the main
+thread's work of a frame: the file reading ahead is not in it; null if none), frames_per_s
+(frames / total_s, cold: everything), and details: the programs and compile seconds by jitted
+function, the process's CPU seconds (cpu_s: less sensitive to other load on the machine than
+the wall-clock figures), the median steady frame, the machine's load average before and after.
 """
 
 from __future__ import annotations
@@ -171,7 +172,9 @@ def measure(root: Path, frames: int | None, config_name: str) -> dict:
         "load_average_after": _load_average(),
         "cpu_count": os.cpu_count(),
         "note": ("cold: fresh process, empty cache folder, no persistent XLA cache; "
-                 "per frame = read + fingerprint + occjax.frame.process_frame + write"),
+                 "per frame (ms_per_frame_steady) = occjax.preprocess.cached_frame: "
+                 "process_frame and handing its arrays to the writer; the file reading runs "
+                 "ahead in a thread"),
     }
 
 
