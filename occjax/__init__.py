@@ -42,7 +42,7 @@ from occjax.occlusion import (
     ray_pool,
     ray_stops,
 )
-from occjax.sampling import sample_masked, sample_points
+from occjax.sampling import sample_masked, sample_modes, sample_points
 
 __all__ = [
     "SAMPLE_MODES",
@@ -76,6 +76,7 @@ __all__ = [
     "ray_pool",
     "ray_stops",
     "sample_masked",
+    "sample_modes",
     "sample_objects",
     "sample_points",
 ]

@@ -7,6 +7,10 @@ measured (``o = 0``), each set drawn uniformly without replacement. Where one si
 points the other fills in; only where the object has fewer valid points than ``num_points`` are
 all of them taken and the remaining outputs drawn again, uniformly with replacement, from them.
 An object without any valid point gives an all-masked output (zeros). Pure, jit- and vmap-able.
+
+``sample_modes`` samples one object under several masks at once (the input modes of
+``occjax.frame``): the same numbers as ``sample_masked`` per mask with the object's key, with
+the random scores drawn once instead of per mask (they are most of the sampler's cost on CPU).
 """
 
 from __future__ import annotations
