@@ -91,7 +91,8 @@ def sample_modes(key, points, masks, num_points: int, occluded_fractions,
         each side is then ranked over its own rows only, and the measured scores are drawn for
         those rows only. The result is the same (a row's score does not depend on how many are
         drawn with JAX's default ``jax_threefry_partitionable``; without it, another uniform
-        sample) as long as the layout holds; measured rows beyond it would never be drawn.
+        sample) as long as the layout holds; rows off it (a measured row from
+        ``measured_rows`` on, an occluded one before it) are never drawn.
     Returns:
       (points (G, num_points, D), mask (G, num_points) bool).
     """
@@ -104,16 +105,16 @@ def sample_modes(key, points, masks, num_points: int, occluded_fractions,
     meas_ok, occ_ok = masks & ~is_occ, masks & is_occ  # (G, K)
     meas_scores = jax.random.uniform(k_meas, (r,))
     occ_scores = jax.random.uniform(k_occ, (k,))
+
     def orders(scores, ok, start):  # (G, num_points) rows of each mask's side, ranked
         if scores.shape[0] == 0:  # the side has no rows: nothing to draw from
             return jnp.zeros((ok.shape[0], num_points), jnp.int32)
         return start + jax.vmap(lambda o: _order(scores, o, num_points))(ok)
 
-    if measured_rows is None:
-        meas_idx, occ_idx = orders(meas_scores, meas_ok, 0), orders(occ_scores, occ_ok, 0)
-    else:  # each side ranked within its own rows, shifted back to rows of the object
-        meas_idx = orders(meas_scores, meas_ok[:, :r], 0)
-        occ_idx = orders(occ_scores[r:], occ_ok[:, r:], r)
+    if measured_rows is not None:  # each side within its own rows (others are never drawn)
+        meas_ok, occ_ok, occ_scores = meas_ok[:, :r], occ_ok[:, r:], occ_scores[r:]
+    meas_idx = orders(meas_scores, meas_ok, 0)
+    occ_idx = orders(occ_scores, occ_ok, k - occ_ok.shape[1])  # back to rows of the object
     per_mask = lambda mi, oi, nm, no, f: _assemble(  # noqa: E731
         k_fill, points, mi, oi, nm, no, num_points, f)
     return jax.vmap(per_mask)(meas_idx, occ_idx, meas_ok.sum(axis=1), occ_ok.sum(axis=1),

@@ -517,3 +517,14 @@ def test_sample_modes_equals_sample_masked_per_mask():
             got_p, got_m = sample_modes(key, points, masks, num, fractions, measured_rows=rows)
             np.testing.assert_array_equal(np.asarray(got_m), want_m)
             np.testing.assert_array_equal(np.asarray(got_p), want_p)
+    # off the layout: a measured row after the ray slots is never drawn with measured_rows
+    stray = int(np.flatnonzero(mask[ray_slots:])[0]) + ray_slots
+    off = np.asarray(points).copy()
+    off[stray, 3] = 0.0
+    key = jax.random.key(5)
+    got_p, _ = sample_modes(key, off, masks[1:2], 300, fractions[1:2], measured_rows=ray_slots)
+    without = masks[1].copy()
+    without[stray] = False
+    want_p, _ = sample_masked(key, off, without, 300, fractions[1])
+    np.testing.assert_array_equal(np.asarray(got_p)[0], np.asarray(want_p))
+    assert not (np.asarray(got_p)[0] == off[stray]).all(axis=1).any()
