@@ -190,7 +190,7 @@ def preprocess_frames(
     # The file work runs beside the computation: a reader thread fingerprints and loads the next
     # frame, a writer thread writes the previous one (one write at a time, each atomic). On
     # exit, even by an error, every write begun is finished (nothing computed is lost); an error
-    # of a frame's files or its write is raised at that frame, in order.
+    # of a frame's files is raised at that frame, one of its write at the next write or the end.
     with ThreadPoolExecutor(1) as reader, ThreadPoolExecutor(1) as writer:
         last_write = None
 
