@@ -186,9 +186,13 @@ def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | N
         pending.clear()
 
     queued = 0
-    for fid in tqdm(ids, desc="evaluate", unit="frame", disable=not progress):
+    # with a cache, each frame's files are read while the one before is computed
+    frames = (preprocess.read_ahead(folder, root, split, ids) if folder is not None
+              else ((fid, None) for fid in ids))
+    for fid, files in tqdm(frames, total=len(ids), desc="evaluate", unit="frame",
+                           disable=not progress):
         if folder is not None:
-            arrays, _ = preprocess.cached_frame(folder, root, split, fid, settings)
+            arrays, _ = preprocess.cached_frame(folder, root, split, fid, settings, files)
         else:
             labels = None if labels_dir is None else label_file(root, split, fid, labels_dir)
             arrays = process_frame(predict.frame_with_labels(root, fid, split, labels), settings)

@@ -24,8 +24,9 @@ import io
 import json
 import os
 import zipfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import closing
 from pathlib import Path
 from typing import NamedTuple
 
@@ -138,6 +139,21 @@ def read_frame(folder: Path, root, split: str, frame_id: str) -> FrameFiles:
     return FrameFiles(fp, None, load_frame(root, frame_id, split))
 
 
+def read_ahead(folder: Path, root, split: str, frame_ids: Sequence[str]
+               ) -> Iterator[tuple[str, FrameFiles]]:
+    """(frame_id, :func:`read_frame`) of each frame in order, the next frame read in a thread
+    while the caller works on the current one (an error of a frame's files is raised at that
+    frame). Close it (``contextlib.closing``) to stop early: the read under way is waited for."""
+    ids = list(frame_ids)
+    with ThreadPoolExecutor(1) as reader:
+        ahead = reader.submit(read_frame, folder, root, split, ids[0]) if ids else None
+        for i, frame_id in enumerate(ids):
+            files = ahead.result()
+            if i + 1 < len(ids):
+                ahead = reader.submit(read_frame, folder, root, split, ids[i + 1])
+            yield frame_id, files
+
+
 def cached_frame(
     folder: Path,
     root,
@@ -188,10 +204,12 @@ def preprocess_frames(
     parts, computed = [], 0
     mine = list(frame_ids)[index::count]
     # The file work runs beside the computation: a reader thread fingerprints and loads the next
-    # frame, a writer thread writes the previous one (one write at a time, each atomic). On
-    # exit, even by an error, every write begun is finished (nothing computed is lost); an error
-    # of a frame's files is raised at that frame, one of its write at the next write or the end.
-    with ThreadPoolExecutor(1) as reader, ThreadPoolExecutor(1) as writer:
+    # frame (read_ahead), a writer thread writes the previous one (one write at a time, each
+    # atomic). On exit, even by an error, every write begun is finished (nothing computed is
+    # lost); an error of a frame's files is raised at that frame, one of its write at the next
+    # write or the end.
+    with closing(read_ahead(folder, root, split, mine)) as frames, \
+            ThreadPoolExecutor(1) as writer:
         last_write = None
 
         def write(path, arrays):
@@ -200,11 +218,8 @@ def preprocess_frames(
                 last_write.result()
             last_write = writer.submit(_save_npz, path, dict(arrays))
 
-        ahead = reader.submit(read_frame, folder, root, split, mine[0]) if mine else None
-        for i, frame_id in enumerate(tqdm(mine, desc=desc, unit="frame", disable=not progress)):
-            files = ahead.result()
-            if i + 1 < len(mine):
-                ahead = reader.submit(read_frame, folder, root, split, mine[i + 1])
+        for frame_id, files in tqdm(frames, total=len(mine), desc=desc, unit="frame",
+                                    disable=not progress):
             arrays, fresh = cached_frame(folder, root, split, frame_id, settings, files, write)
             computed += fresh
             arrays["frame_id"] = np.full(arrays["index"].shape, frame_id, dtype="U16")
