@@ -45,6 +45,7 @@ import json
 import math
 import sys
 from collections.abc import Sequence
+from contextlib import closing
 from pathlib import Path
 from typing import Any
 
@@ -186,22 +187,25 @@ def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | N
         pending.clear()
 
     queued = 0
-    # with a cache, each frame's files are read while the one before is computed
+    # with a cache, each frame's files are read while the one before is computed (closed on
+    # leaving, an error included: the read under way is waited for)
     frames = (preprocess.read_ahead(folder, root, split, ids) if folder is not None
               else ((fid, None) for fid in ids))
-    for fid, files in tqdm(frames, total=len(ids), desc="evaluate", unit="frame",
-                           disable=not progress):
-        if folder is not None:
-            arrays, _ = preprocess.cached_frame(folder, root, split, fid, settings, files)
-        else:
-            labels = None if labels_dir is None else label_file(root, split, fid, labels_dir)
-            arrays = process_frame(predict.frame_with_labels(root, fid, split, labels), settings)
-        if len(arrays["index"]):
-            pending.append((fid, {k: arrays[k] for k in keep}))
-            queued += len(arrays["index"])
-        if queued >= CHUNK_BATCHES * int(batch_size):
-            flush()
-            queued = 0
+    with closing(frames):
+        for fid, files in tqdm(frames, total=len(ids), desc="evaluate", unit="frame",
+                               disable=not progress):
+            if folder is not None:
+                arrays, _ = preprocess.cached_frame(folder, root, split, fid, settings, files)
+            else:
+                labels = None if labels_dir is None else label_file(root, split, fid, labels_dir)
+                frame = predict.frame_with_labels(root, fid, split, labels)
+                arrays = process_frame(frame, settings)
+            if len(arrays["index"]):
+                pending.append((fid, {k: arrays[k] for k in keep}))
+                queued += len(arrays["index"])
+            if queued >= CHUNK_BATCHES * int(batch_size):
+                flush()
+                queued = 0
     flush()
     summary = summarise(rows, trained.names)
     summary.update(frames=len(ids), root=str(root), split=split,
