@@ -7,6 +7,12 @@ from pathlib import Path
 
 import jax
 import pytest
+from xla_options import xla_flags
+
+# Every program of the suite (and of its subprocesses) compiled with occjax's CPU compiler
+# options, as training compiles its programs (tests/xla_options.py). XLA reads XLA_FLAGS when
+# the backend starts, which no import above does.
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {xla_flags()}".strip()
 
 # ../shared/kitti beside the checkout (present for developers and CI, absent in a user's clone);
 # OCCJAX_TEST_KITTI points elsewhere.

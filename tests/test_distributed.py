@@ -26,6 +26,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 from train_helpers import shapes_dataset, tiny_config  # noqa: E402
+from xla_options import xla_flags  # noqa: E402
 
 from occjax import input_pipeline, parallel, preprocess, train  # noqa: E402
 
@@ -209,8 +210,9 @@ def test_two_processes_train_the_single_process_epoch(tmp_path, monkeypatch):
     workdir = tmp_path / "two"
     code = WORKER.format(tests=str(Path(__file__).parent), root=str(root), cache=str(cache),
                          address=address, workdir=str(workdir))
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    env.update(JAX_PLATFORMS="cpu", JAX_ENABLE_COMPILATION_CACHE="false")
+    # one CPU device a process (no device count from the caller's XLA_FLAGS), the suite's options
+    env = dict(os.environ, XLA_FLAGS=xla_flags(), JAX_PLATFORMS="cpu",
+               JAX_ENABLE_COMPILATION_CACHE="false")
     t0 = time.perf_counter()
     procs = [
         subprocess.Popen([sys.executable, "-c", code, str(pid)], env=env, text=True,

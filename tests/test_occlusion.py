@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from xla_options import XLA_DEFAULTS
 
 from occjax import reference
 from occjax.data.boxes import labels_to_boxes, points_in_boxes
@@ -68,13 +69,19 @@ def march(points, boxes, ground, self_margin=0.2):
                            dataclasses.replace(CFG, self_margin=self_margin))
 
 
-def fixed_scan(frame, boxes, ground, config=CFG):
+def fixed_scan(frame, boxes, ground, config=CFG, compiler_options=None):
     """``occlude_scan`` of a real frame with the fixed capacities of ``config``, the boxes padded
     to 16 masked rows (one compiled shape for every frame and box count; a masked box changes
-    nothing), the outputs cut to the real boxes (host arrays)."""
+    nothing), the outputs cut to the real boxes (host arrays). ``compiler_options``: compiled
+    with these (e.g. XLA's defaults) instead of the suite's (tests/xla_options.py)."""
     scan = pad_scan(frame.points)
     padded, box_mask = pad_boxes(boxes, 16)
-    out = jax.device_get(occlude_scan(scan.points, scan.mask, padded, box_mask, ground, config))
+    args = (scan.points, scan.mask, padded, box_mask, ground)
+    if compiler_options is None:
+        out = occlude_scan(*args, config)
+    else:
+        out = occlude_scan.lower(*args, config).compile(compiler_options=compiler_options)(*args)
+    out = jax.device_get(out)
     return jax.tree_util.tree_map(lambda v: v[: len(boxes)], out)
 
 
@@ -195,10 +202,12 @@ def test_ray_stops_match_marching(real):
 
 def test_ladder_capacities_equal_fixed_capacities(real):
     """occlude_frame cuts the capacities to the frame (on the ladders); the fixed default
-    capacities of occlude_scan give the same counts and the same occluded points."""
+    capacities of occlude_scan give the same counts and the same occluded points. The public
+    occlude_scan is compiled as a caller's jax.jit compiles it, with XLA's default options
+    (occlude_frame's programs with occjax's)."""
     slots = []
     for frame, boxes, ground, res, _, _ in real.values():
-        fixed = fixed_scan(frame, boxes, ground)
+        fixed = fixed_scan(frame, boxes, ground, compiler_options=XLA_DEFAULTS)
         m = len(boxes)
         assert res.points.shape[1] <= fixed.points.shape[1]
         slots.append(res.points.shape[1] < fixed.points.shape[1])

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from xla_options import XLA_DEFAULTS
 
 from occjax import xla_cpu
 from occjax.xla_cpu import any_rows, cumsum, first_true, materialize, min_cols
@@ -69,13 +70,15 @@ def _mixed_ops(x, w, key):
 def test_jit_with_cpu_options_gives_the_default_compilations_results():
     """Equal to float rounding, integers exactly. Not bit for bit in general: XLA recomputes a
     fused value inside a consumer (here the sort's input) and the two emitters may round that
-    copy differently (1 ulp seen); the occlusion tests compare ``occlude_frame`` (these options)
-    with ``occlude_scan`` (the defaults) on real frames."""
+    copy differently (1 ulp seen); test_ladder_capacities_equal_fixed_capacities compares
+    ``occlude_frame`` (these options) with ``occlude_scan`` (the defaults) on real frames. The
+    suite compiles with occjax's options (tests/xla_options.py): the reference here is given
+    XLA's defaults explicitly."""
     rng = np.random.default_rng(0)
     x = rng.normal(size=(257, 4)).astype(np.float32)
     w = rng.normal(size=(4, 33)).astype(np.float32)
     key = jax.random.key(3)
-    plain = jax.jit(_mixed_ops)(x, w, key)
+    plain = jax.jit(_mixed_ops, compiler_options=XLA_DEFAULTS)(x, w, key)
     fast = xla_cpu.jit(_mixed_ops)(x, w, key)
     np.testing.assert_array_equal(np.asarray(fast["count"]), np.asarray(plain["count"]))
     for name in ("y", "rows", "cols", "sorted"):
