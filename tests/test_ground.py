@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from xla_options import XLA_DEFAULTS
 
 from occjax import gp, ground
 from occjax.data.boxes import box_bottom_z, labels_to_boxes
@@ -438,6 +439,25 @@ def test_real_frames_ground_under_boxes(kitti_root):
     flat = _box_errors(kitti_root, lambda p, m: flat_model)
     assert np.abs(plane).mean() <= 0.15, f"RANSAC MAE {np.abs(plane).mean():.4f} m"
     assert np.abs(gp).mean() < np.abs(plane).mean() < np.abs(flat).mean()
+
+
+def test_xla_default_compilation_gives_the_same_ground(kitti_root):
+    """The suite compiles with occjax's CPU options (tests/xla_options.py); a caller's plain
+    ``jax.jit`` compiles ``fit_ground`` with XLA's defaults: the same heights under every box of
+    the real frames, to float rounding."""
+    cfg = ground.GroundConfig()
+    compiled = {}
+
+    def with_defaults(points, mask):
+        if not compiled:  # one padded shape: compiled once
+            lowered = ground.fit_ground.lower(points, mask, cfg)
+            compiled["fit"] = lowered.compile(compiler_options=XLA_DEFAULTS)
+        return compiled["fit"](points, mask)
+
+    suite = _box_errors(kitti_root, lambda p, m: ground.fit_ground(p, m, cfg))
+    defaults = _box_errors(kitti_root, with_defaults)
+    assert len(suite) >= 40
+    np.testing.assert_allclose(defaults, suite, rtol=0, atol=1e-4)
 
 
 def test_semantic_kitti_ground_f1(semantic_kitti_scan):

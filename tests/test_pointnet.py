@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
+from xla_options import XLA_DEFAULTS
 
 from occjax.models import PointNet, feature_transform_regularizer
 
@@ -323,9 +324,12 @@ def test_matches_naive_reference_values_and_gradients(train):
         logits, a = mdl(pts, mask) if fused else _naive_forward(mdl, pts, mask, train)
         return jnp.sum(jnp.sin(logits)) + feature_transform_regularizer(a, 1.0), logits
 
-    grad = jax.jit(jax.value_and_grad(loss, has_aux=True), static_argnums=1)
-    (_, lg1), g1 = grad(params, True)
-    (_, lg2), g2 = grad(params, False)
+    grad = jax.value_and_grad(loss, has_aux=True)
+    (_, lg1), g1 = jax.jit(grad, static_argnums=1)(params, True)
+    # the reference compiled as a caller's plain jax.jit compiles it (XLA's defaults), the
+    # model as the suite and training compile it (occjax's CPU options; tests/xla_options.py)
+    reference = jax.jit(grad, static_argnums=1, compiler_options=XLA_DEFAULTS)
+    (_, lg2), g2 = reference(params, False)
     np.testing.assert_allclose(np.asarray(lg1), np.asarray(lg2), rtol=2e-4, atol=2e-4)
     flat1 = nnx.to_flat_state(g1)
     flat2 = dict(nnx.to_flat_state(g2))
