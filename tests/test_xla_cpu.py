@@ -1,8 +1,15 @@
 """occjax.xla_cpu: the fast forms give exactly the plain results (NumPy references); its jit
-picks the CPU options on the CPU only and gives the default compilation's results (that the
-options reach XLA is not visible through JAX's public API; the compile times are benchmarks')."""
+picks the CPU options on the CPU only and gives the default compilation's results. Which
+emitters compiled a program shows in its optimised HLO; the compile times are benchmarks'."""
 
 from __future__ import annotations
+
+import hashlib
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -89,6 +96,49 @@ def test_jit_with_cpu_options_gives_the_default_compilations_results():
     np.testing.assert_array_equal(np.asarray(scaled(x, 3)), x * np.float32(3))
     lowered = xla_cpu.jit(_mixed_ops).lower(x, w, key)  # jax.jit's methods are forwarded
     np.testing.assert_array_equal(np.asarray(lowered.compile()(x, w, key)["y"]), fast["y"])
+
+
+_OPTIMISED_TEXT = """
+import hashlib, sys
+sys.path.insert(0, {tests!r})
+import jax, numpy as np
+import test_xla_cpu as t
+compiled = jax.jit(t._mixed_ops).lower(*t._mixed_args()).compile()
+print(hashlib.sha256(t._program(compiled).encode()).hexdigest())
+"""
+
+
+def _program(compiled) -> str:
+    """The optimised HLO of ``compiled`` without its source locations (the tables of files and
+    stack frames and each instruction's metadata: they differ with the caller)."""
+    text = re.sub(r"(?m)^(FileNames|FunctionNames|FileLocations|StackFrames)\n(?:.+\n)*", "",
+                  compiled.as_text())
+    return re.sub(r", metadata=\{[^}]*\}", "", text)
+
+
+def _mixed_args():
+    rng = np.random.default_rng(0)
+    return (rng.normal(size=(257, 4)).astype(np.float32),
+            rng.normal(size=(4, 33)).astype(np.float32), jax.random.key(3))
+
+
+def test_which_options_compile_the_suite_and_occjax_s_programs():
+    """By the optimised HLO: occjax's jit compiles with CPU_COMPILER_OPTIONS, so does the suite's
+    plain jax.jit (conftest's XLA_FLAGS), and XLA_DEFAULTS compile what a process without
+    XLA_FLAGS compiles. (The HLO shows the fusion emitters; the LLVM level acts after it.)"""
+    lowered = jax.jit(_mixed_ops).lower(*_mixed_args())
+    options = _program(lowered.compile(compiler_options=xla_cpu.CPU_COMPILER_OPTIONS))
+    defaults = _program(lowered.compile(compiler_options=XLA_DEFAULTS))
+    assert "metadata=" not in defaults and "StackFrames" not in defaults
+    assert defaults != options
+    assert _program(lowered.compile()) == options
+    assert _program(xla_cpu.jit(_mixed_ops).lower(*_mixed_args()).compile()) == options
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    proc = subprocess.run(
+        [sys.executable, "-c", _OPTIMISED_TEXT.format(tests=str(Path(__file__).parent))],
+        env=dict(env, JAX_PLATFORMS="cpu"), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.split()[-1] == hashlib.sha256(defaults.encode()).hexdigest()
 
 
 def test_jit_options_are_cpu_only_and_top_level_only():
