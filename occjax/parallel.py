@@ -24,6 +24,7 @@ them whole). Only process 0 writes the workdir; orbax coordinates the checkpoint
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -194,12 +195,39 @@ def shard_objects(
     return [take_objects(objects, shard == s) for s in range(num_shards)]
 
 
-def barrier(name: str) -> None:
-    """All processes wait here (no-op in a single process)."""
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
+# How long a barrier waits for the other processes: process 0 may be generating the data, and
+# each process preprocesses its share of a large KITTI folder before the next one.
+BARRIER_TIMEOUT_S = 6 * 3600
+_barrier_calls = itertools.count()  # every process passes the same barriers in the same order
+_collectives_ready = False  # the devices' collectives set up (by a barrier's end)
 
-        multihost_utils.sync_global_devices(name)
+
+def barrier(name: str, timeout_s: float = BARRIER_TIMEOUT_S) -> None:
+    """All processes wait here, up to ``timeout_s`` (no-op in a single process).
+
+    The barrier of ``jax.distributed``'s coordination service, not a device collective: on
+    CPU the first collective over the devices (once every process has started its backend)
+    sets up its gloo context waiting only 30 s for the others, which a process still
+    generating or reading data outlasts (``Gloo context initialization failed:
+    DEADLINE_EXCEEDED``; tests/test_distributed.py, the same error as in CI). That context is
+    set up at the first barrier's end, every process there, and kept for the training's
+    collectives (later ones wait longer). A process that dies fails the barrier for the others
+    (the service's heartbeats).
+    """
+    if jax.process_count() == 1:
+        return
+    from jax._src import distributed  # the service's client: JAX has no public handle
+    from jax.experimental import multihost_utils
+
+    global _collectives_ready
+    client = distributed.global_state.client
+    if client is not None:  # else several processes without jax.distributed (a TPU runtime)
+        # barrier ids must not repeat within a run (a process may train several times)
+        client.wait_at_barrier(f"{name}/{next(_barrier_calls)}", int(timeout_s * 1000))
+        if _collectives_ready:
+            return
+    multihost_utils.sync_global_devices(name)
+    _collectives_ready = True
 
 
 def train_shards(train: Any, num_shards: int) -> TrainShards:

@@ -144,6 +144,47 @@ WORKER = textwrap.dedent(
 )
 
 
+LATE = textwrap.dedent(
+    """
+    import sys, time
+    import jax
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize({address!r}, num_processes=2, process_id=int(sys.argv[1]))
+    import jax.numpy as jnp
+    from jax.experimental import multihost_utils
+    from occjax import parallel
+    jnp.zeros(1).block_until_ready()  # the backend started (as an import or the data may)
+    if jax.process_index() == 0:
+        time.sleep({late_s})  # e.g. generating the data the others wait for
+    parallel.barrier("late")
+    total = multihost_utils.process_allgather(jnp.ones(1) * (jax.process_index() + 1))
+    print("RESULT", float(total.sum()))
+    """
+)
+
+
+def test_a_barrier_waits_for_a_process_longer_than_the_collectives_set_up():
+    """Process 0 reaches the barrier 35 s after the other (it generates the data, say): a device
+    collective as the barrier fails its gloo set-up after 30 s (``DEADLINE_EXCEEDED``, what
+    this test gave with ``multihost_utils.sync_global_devices``); ``parallel.barrier`` waits,
+    and the collectives work after it."""
+    code = LATE.format(address=f"127.0.0.1:{free_port()}", late_s=35)
+    env = dict(os.environ, XLA_FLAGS=xla_flags(), JAX_PLATFORMS="cpu",
+               JAX_ENABLE_COMPILATION_CACHE="false")
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(pid)], env=env, text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+             for pid in range(2)]
+    try:
+        outs = [proc.communicate(timeout=150) for proc in procs]
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+    for pid, (proc, (out, err)) in enumerate(zip(procs, outs, strict=True)):
+        assert proc.returncode == 0, f"process {pid}:\n{err[-3000:]}"
+        assert out.split("RESULT", 1)[1].split() == ["3.0"], out
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -233,8 +274,10 @@ def test_two_processes_train_the_single_process_epoch(tmp_path, monkeypatch):
             if proc.poll() is None:
                 proc.kill()
     two_s = time.perf_counter() - t0
-    for proc, (_, err) in zip(procs, outs, strict=True):
-        assert proc.returncode == 0, err[-4000:]
+    failed = [f"process {pid} (exit {proc.returncode}):\n{err[-3000:]}"
+              for pid, (proc, (_, err)) in enumerate(zip(procs, outs, strict=True))
+              if proc.returncode != 0]
+    assert not failed, "\n".join(failed)  # every failing process's error: one may cause another's
     train_frames = (root / "ImageSets" / "train.txt").read_text().split()
     assert [c["shard"] for c in calls if c["desc"].startswith("preprocess train")] == [
         [0, 2], [1, 2]]
