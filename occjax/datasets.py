@@ -27,7 +27,7 @@ from occjax.data.splits import read_split_file, split_frames
 from occjax.frame import FrameSettings
 from occjax.ground import GroundConfig
 from occjax.occlusion import OcclusionConfig
-from occjax.parallel import TrainShards, barrier, local_shards, num_data_shards
+from occjax.parallel import TrainShards, barrier_after, local_shards, num_data_shards
 
 SPLITS = ("train", "val", "test")
 
@@ -189,9 +189,11 @@ def prepare_datasets(
     count, index = jax.process_count(), jax.process_index()
     log = print if progress and index == 0 else (lambda *a, **k: None)
     shards = num_data_shards(config) if num_shards is None else int(num_shards)
-    # process 0 finds or generates the data; the others wait for it
-    info = resolve_data(config.data, progress=progress) if index == 0 else None
-    barrier("occjax.datasets.resolve_data")
+    # process 0 finds or generates the data; the others wait for it (and fail with its error)
+    info = None
+    with barrier_after("occjax.datasets.resolve_data"):
+        if index == 0:
+            info = resolve_data(config.data, progress=progress)
     if info is None:
         info = resolve_data(config.data, progress=False, generate=False)
     log(f"data: {info.source} at {info.root} ({info.how})")
@@ -222,23 +224,24 @@ def prepare_datasets(
     sharded_train = shards > 1 or count > 1
     datasets: dict[str, Any] = {}
     loaded: dict[str, list[dict[str, np.ndarray]]] = {}
-    # 1. this process's training shards; its share of the other splits' frames (into the cache)
-    for name in splits_to_load:
-        if name == "train" and sharded_train:
-            mine = local_shards(shards)
-            for s in mine:
-                if not splits[name][s::shards]:
-                    raise ValueError(
-                        f"data shard {s} of {shards} has no frames: the train split has only "
-                        f"{len(splits[name])} frames"
-                    )
-            loaded[name] = [load(name, (s, shards)) for s in mine]
-            datasets[name] = TrainShards(
-                shards, {s: inputs(a) for s, a in zip(mine, loaded[name], strict=True)}
-            )
-        elif count > 1 and splits[name][index::count]:
-            load(name, (index, count))
-    barrier("occjax.datasets.preprocess")
+    # 1. this process's training shards; its share of the other splits' frames (into the cache);
+    # an error in one process's share is raised in every process at the barrier
+    with barrier_after("occjax.datasets.preprocess"):
+        for name in splits_to_load:
+            if name == "train" and sharded_train:
+                mine = local_shards(shards)
+                for s in mine:
+                    if not splits[name][s::shards]:
+                        raise ValueError(
+                            f"data shard {s} of {shards} has no frames: the train split has only "
+                            f"{len(splits[name])} frames"
+                        )
+                loaded[name] = [load(name, (s, shards)) for s in mine]
+                datasets[name] = TrainShards(
+                    shards, {s: inputs(a) for s, a in zip(mine, loaded[name], strict=True)}
+                )
+            elif count > 1 and splits[name][index::count]:
+                load(name, (index, count))
     # 2. the whole validation and test splits on every process (read from the cache)
     for name in splits_to_load:
         if name not in datasets:

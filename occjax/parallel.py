@@ -23,8 +23,10 @@ them whole). Only process 0 writes the workdir; orbax coordinates the checkpoint
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
+import time
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -202,17 +204,18 @@ _barrier_calls = itertools.count()  # every process passes the same barriers in 
 _collectives_ready = False  # the devices' collectives set up (by a barrier's end)
 
 
-def barrier(name: str, timeout_s: float = BARRIER_TIMEOUT_S) -> None:
-    """All processes wait here, up to ``timeout_s`` (no-op in a single process).
+def barrier(name: str, timeout_s: float = BARRIER_TIMEOUT_S, error: str | None = None) -> None:
+    """All processes wait here, up to ``timeout_s`` (no-op in a single process). ``error``: this
+    process failed before the barrier (the message): it does not wait, and every other process
+    raises the message at the barrier instead of waiting for it.
 
-    The barrier of ``jax.distributed``'s coordination service, not a device collective: on
-    CPU the first collective over the devices (once every process has started its backend)
-    sets up its gloo context waiting only 30 s for the others, which a process still
-    generating or reading data outlasts (``Gloo context initialization failed:
-    DEADLINE_EXCEEDED``; tests/test_distributed.py, the same error as in CI). That context is
-    set up at the first barrier's end, every process there, and kept for the training's
-    collectives (later ones wait longer). A process that dies fails the barrier for the others
-    (the service's heartbeats).
+    Keys of ``jax.distributed``'s coordination service, not a device collective: on CPU the
+    first collective over the devices (once every process has started its backend) sets up
+    its gloo context waiting only 30 s for the others, which a process still generating or
+    reading data outlasts (``Gloo context initialization failed: DEADLINE_EXCEEDED``;
+    tests/test_distributed.py, the same error as in CI). That context is set up at the first
+    barrier's end, every process there, and kept for the training's collectives (later ones
+    wait longer).
     """
     if jax.process_count() == 1:
         return
@@ -222,12 +225,37 @@ def barrier(name: str, timeout_s: float = BARRIER_TIMEOUT_S) -> None:
     global _collectives_ready
     client = distributed.global_state.client
     if client is not None:  # else several processes without jax.distributed (a TPU runtime)
-        # barrier ids must not repeat within a run (a process may train several times)
-        client.wait_at_barrier(f"{name}/{next(_barrier_calls)}", int(timeout_s * 1000))
+        # ids must not repeat within a run (a process may train several times)
+        key = f"occjax/barrier/{name}/{next(_barrier_calls)}"
+        client.key_value_set(f"{key}/{jax.process_index()}",
+                             "ok" if error is None else f"failed: {error}")
+        if error is not None:
+            return
+        deadline = time.monotonic() + timeout_s
+        for process in range(jax.process_count()):
+            left_ms = max(1, int(1000 * (deadline - time.monotonic())))
+            state = client.blocking_key_value_get(f"{key}/{process}", left_ms)
+            if state != "ok":
+                raise RuntimeError(f"process {process} {state} (before barrier {name!r})")
         if _collectives_ready:
             return
+    elif error is not None:
+        return
     multihost_utils.sync_global_devices(name)
     _collectives_ready = True
+
+
+@contextlib.contextmanager
+def barrier_after(name: str, timeout_s: float = BARRIER_TIMEOUT_S):
+    """``with barrier_after(name): ...`` runs the block, then :func:`barrier` ``name``; an error
+    in the block is raised here and, at the barrier, in every other process (which would
+    otherwise wait for this one)."""
+    try:
+        yield
+    except Exception as err:
+        barrier(name, timeout_s, error=f"{type(err).__name__}: {err}")
+        raise
+    barrier(name, timeout_s)
 
 
 def train_shards(train: Any, num_shards: int) -> TrainShards:

@@ -154,21 +154,20 @@ LATE = textwrap.dedent(
     from jax.experimental import multihost_utils
     from occjax import parallel
     jnp.zeros(1).block_until_ready()  # the backend started (as an import or the data may)
-    if jax.process_index() == 0:
-        time.sleep({late_s})  # e.g. generating the data the others wait for
-    parallel.barrier("late")
+    with parallel.barrier_after("data"):
+        if jax.process_index() == 0:
+            time.sleep({late_s})  # e.g. generating the data the others wait for
+            if {fail!r}:
+                raise FileNotFoundError({fail!r})
     total = multihost_utils.process_allgather(jnp.ones(1) * (jax.process_index() + 1))
     print("RESULT", float(total.sum()))
     """
 )
 
 
-def test_a_barrier_waits_for_a_process_longer_than_the_collectives_set_up():
-    """Process 0 reaches the barrier 35 s after the other (it generates the data, say): a device
-    collective as the barrier fails its gloo set-up after 30 s (``DEADLINE_EXCEEDED``, what
-    this test gave with ``multihost_utils.sync_global_devices``); ``parallel.barrier`` waits,
-    and the collectives work after it."""
-    code = LATE.format(address=f"127.0.0.1:{free_port()}", late_s=35)
+def run_late(late_s: float, fail: str = "") -> list[tuple[int, str, str]]:
+    """(exit code, stdout, stderr) of the two LATE processes."""
+    code = LATE.format(address=f"127.0.0.1:{free_port()}", late_s=late_s, fail=fail)
     env = dict(os.environ, XLA_FLAGS=xla_flags(), JAX_PLATFORMS="cpu",
                JAX_ENABLE_COMPILATION_CACHE="false")
     procs = [subprocess.Popen([sys.executable, "-c", code, str(pid)], env=env, text=True,
@@ -180,9 +179,29 @@ def test_a_barrier_waits_for_a_process_longer_than_the_collectives_set_up():
         for proc in procs:
             if proc.poll() is None:
                 proc.kill()
-    for pid, (proc, (out, err)) in enumerate(zip(procs, outs, strict=True)):
-        assert proc.returncode == 0, f"process {pid}:\n{err[-3000:]}"
+    return [(proc.returncode, out, err) for proc, (out, err) in zip(procs, outs, strict=True)]
+
+
+def test_a_barrier_waits_for_a_process_longer_than_the_collectives_set_up():
+    """Process 0 reaches the barrier 35 s after the other (it generates the data, say): a device
+    collective as the barrier fails its gloo set-up after 30 s (``DEADLINE_EXCEEDED``, what
+    this test gave with ``multihost_utils.sync_global_devices``); ``parallel.barrier`` waits,
+    and the collectives work after it."""
+    for pid, (code, out, err) in enumerate(run_late(35)):
+        assert code == 0, f"process {pid}:\n{err[-3000:]}"
         assert out.split("RESULT", 1)[1].split() == ["3.0"], out
+
+
+def test_an_error_before_a_barrier_is_raised_in_every_process():
+    """Process 0 fails before the barrier (a missing KITTI folder, say): the other raises its
+    error at the barrier at once, instead of waiting for it."""
+    t0 = time.perf_counter()
+    (code0, _, err0), (code1, out1, err1) = run_late(0, fail="no KITTI at /nowhere")
+    assert code0 != 0 and "FileNotFoundError: no KITTI at /nowhere" in err0
+    assert code1 != 0 and "RESULT" not in out1
+    assert ("process 0 failed: FileNotFoundError: no KITTI at /nowhere (before barrier 'data')"
+            in err1), err1[-3000:]
+    assert time.perf_counter() - t0 < 60  # not a heartbeat's or the shutdown's timeout
 
 
 def free_port() -> int:
