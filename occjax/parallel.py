@@ -224,25 +224,25 @@ def barrier(name: str, timeout_s: float = BARRIER_TIMEOUT_S, error: str | None =
 
     global _collectives_ready
     client = distributed.global_state.client
-    if client is not None:  # else several processes without jax.distributed (a TPU runtime)
-        # ids must not repeat within a run (a process may train several times)
-        key = f"occjax/barrier/{name}/{next(_barrier_calls)}"
-        client.key_value_set(f"{key}/{jax.process_index()}",
-                             "ok" if error is None else f"failed: {error}")
-        if error is not None:
-            return
-        deadline = time.monotonic() + timeout_s
-        for process in range(jax.process_count()):
-            left_ms = max(1, int(1000 * (deadline - time.monotonic())))
-            state = client.blocking_key_value_get(f"{key}/{process}", left_ms)
-            if state != "ok":
-                raise RuntimeError(f"process {process} {state} (before barrier {name!r})")
-        if _collectives_ready:
-            return
-    elif error is not None:
+    if client is None:  # several processes without jax.distributed (a TPU runtime)
+        if error is None:
+            multihost_utils.sync_global_devices(name)
         return
-    multihost_utils.sync_global_devices(name)
-    _collectives_ready = True
+    # ids must not repeat within a run (a process may train several times)
+    key = f"occjax/barrier/{name}/{next(_barrier_calls)}"
+    client.key_value_set(f"{key}/{jax.process_index()}",
+                         "ok" if error is None else f"failed: {error}")
+    if error is not None:
+        return
+    deadline = time.monotonic() + timeout_s
+    for process in range(jax.process_count()):
+        left_ms = max(1, int(1000 * (deadline - time.monotonic())))
+        state = client.blocking_key_value_get(f"{key}/{process}", left_ms)
+        if state != "ok":
+            raise RuntimeError(f"process {process} {state} (before barrier {name!r})")
+    if not _collectives_ready:
+        multihost_utils.sync_global_devices(name)
+        _collectives_ready = True
 
 
 @contextlib.contextmanager

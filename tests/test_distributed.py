@@ -165,14 +165,20 @@ LATE = textwrap.dedent(
 )
 
 
-def run_late(late_s: float, fail: str = "") -> list[tuple[int, str, str]]:
-    """(exit code, stdout, stderr) of the two LATE processes."""
-    code = LATE.format(address=f"127.0.0.1:{free_port()}", late_s=late_s, fail=fail)
+def start_processes(code: str, count: int = 2) -> list[subprocess.Popen]:
+    """``python -c code <process id>`` for each process, on one CPU device each (no device
+    count from the caller's XLA_FLAGS; the suite's compiler options), without the XLA cache."""
     env = dict(os.environ, XLA_FLAGS=xla_flags(), JAX_PLATFORMS="cpu",
                JAX_ENABLE_COMPILATION_CACHE="false")
-    procs = [subprocess.Popen([sys.executable, "-c", code, str(pid)], env=env, text=True,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-             for pid in range(2)]
+    return [subprocess.Popen([sys.executable, "-c", code, str(pid)], env=env, text=True,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            for pid in range(count)]
+
+
+def run_late(late_s: float, fail: str = "") -> list[tuple[int, str, str]]:
+    """(exit code, stdout, stderr) of the two LATE processes."""
+    procs = start_processes(
+        LATE.format(address=f"127.0.0.1:{free_port()}", late_s=late_s, fail=fail))
     try:
         outs = [proc.communicate(timeout=150) for proc in procs]
     finally:
@@ -270,15 +276,8 @@ def test_two_processes_train_the_single_process_epoch(tmp_path, monkeypatch):
     workdir = tmp_path / "two"
     code = WORKER.format(tests=str(Path(__file__).parent), root=str(root), cache=str(cache),
                          address=address, workdir=str(workdir))
-    # one CPU device a process (no device count from the caller's XLA_FLAGS), the suite's options
-    env = dict(os.environ, XLA_FLAGS=xla_flags(), JAX_PLATFORMS="cpu",
-               JAX_ENABLE_COMPILATION_CACHE="false")
     t0 = time.perf_counter()
-    procs = [
-        subprocess.Popen([sys.executable, "-c", code, str(pid)], env=env, text=True,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        for pid in range(2)
-    ]
+    procs = start_processes(code)
     try:
         # one process, the same two data shards
         calls: list = []
