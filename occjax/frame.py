@@ -5,25 +5,14 @@ benchmark all go through these two functions, with the same capacity policy:
 
 * :func:`occlude_frame`: pad the scan and the boxes, fit the ground (``occjax.ground``) and run
   the three occlusion stages (``occjax.occlusion``: ``candidate_rays`` -> ``ray_pool`` ->
-  ``occluded_points``, the last as :func:`chunk_rays` -> ``pack_objects``) with capacities read
+  ``occluded_points``, the last as ``box_rays`` -> ``pack_objects``) with capacities read
   off the frame between the stages and rounded up to short fixed ladders (see "Capacity policy"
   below), so a whole dataset compiles a handful of programs;
 * :func:`process_frame`: ``occlude_frame`` of a loaded ``Frame`` and, per object, one fixed
-  sample of ``num_points`` points for every input mode (:data:`SAMPLE_MODES`); these arrays are
+  sample of ``num_points`` points for every input mode (``occjax.object_samples``); these arrays are
   what the preprocessing cache stores and training reads.
 
-Sample modes (the network's input is chosen later by ``config.input``, see
-``occjax.input_pipeline.INPUT_MODES``; all modes of an object share its measured points):
-
-* ``raw``: measured points only (o = 0), the 3D baseline;
-* ``occ``: measured and occluded points, ``round(P * occluded_fraction)`` occluded (the paper);
-* ``occ_self`` / ``occ_obstacle``: as ``occ`` with only the self- / obstacle-occluded points;
-* ``box_fill``: the ``occ`` sample with each occluded point replaced by a point drawn uniformly
-  inside the box (same count): the box extent without any visibility reasoning.
-
-PRNG: the frame key is ``fold_in(key(seed), frame number)``, split into (ground key, objects
-key); object i samples with ``fold_in(objects key, i)`` (``box_fill`` draws its in-box points
-with ``fold_in(that, 1)``), so an object's sample does not depend on the other boxes.
+Sample modes, the per-object samples and their PRNG keys: ``occjax.object_samples``.
 
 Capacity policy (every compiled shape of a run comes from these few numbers; the counts and
 points are always those of ``occjax.occlude_scan`` of each group of boxes with the bounds
@@ -46,9 +35,13 @@ points are always those of ``occjax.occlude_scan`` of each group of boxes with t
 
 A run therefore compiles one ground program, one candidate program, a program of ``ray_pool`` per
 pool rung, and one packing (``pack_objects``) and one sampling program per object rung (``python -m
-occjax.bench preprocess`` counts them): between the pool and the packing, each chunk's rays are
-compacted on the host (:func:`chunk_rays`, NumPy), so no program depends on both the pool's and the
-object's capacities. Each group is one ``occlude_scan`` call with smaller capacities: where a frame
+occjax.bench preprocess`` counts them). The pool's program also compacts every box's rays on the
+device (``box_rays`` with ``min(pool rung, max_rays_per_object)`` slots: all the rays a box can
+keep), and only the boxes' needs decide the chunks on the host; each chunk's rows are then sliced
+off those compacted rays to the chunk's ray slots (:func:`slice_box_rays`, a view and a copy of a
+few hundred kB), so no program depends on both the pool's and the object's capacities. The
+scan-level stages and the compaction loop over the real boxes only (a masked row costs nothing).
+Each group is one ``occlude_scan`` call with smaller capacities: where a frame
 has more than BOX_GROUP boxes, each group has its own pool (of ``max_pool_rays``). The stage
 configs are cut to the fields each stage reads, so settings that differ only in another stage's
 bounds share the compiled programs.
@@ -59,31 +52,30 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import time
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from occjax.data.dataset import frame_objects, pad_boxes, pad_scan
 from occjax.data.kitti import Frame
 from occjax.ground import GroundConfig
 from occjax.ground import fit as fit_ground_model
+
+# SAMPLE_MODES, sample_objects: the per-mode samples live in occjax.object_samples (re-exported)
+from occjax.object_samples import SAMPLE_MODES, empty_samples, sample_objects  # noqa: F401
 from occjax.occlusion import (
-    SOURCE_OBSTACLE,
-    SOURCE_SELF,
     BoxRays,
     OccludedObject,
     OcclusionConfig,
     RayPool,
+    box_rays,
     candidate_rays,
     pack_objects,
     ray_pool,
 )
-from occjax.sampling import sample_modes
 from occjax.xla_cpu import jit
-
-SAMPLE_MODES = ("raw", "occ", "occ_self", "occ_obstacle", "box_fill")
 
 # Capacity policy (see the module docstring). A new compiled shape costs ~2-10 s of XLA
 # compilation against ~10-100 ms of work per frame, so every run should see only a handful:
@@ -115,7 +107,8 @@ class FrameSettings:
 class ObjectChunk(NamedTuple):
     """The object stage of some boxes of a frame, run with one set of capacities.
 
-    rows: (c,) int32 the box of each row (rows from ``count`` on repeat a box and are ignored).
+    rows: (c,) int32 the box of each row (rows from ``count`` on repeat a box, are empty and
+    ignored).
     count: the rows that hold boxes. capacities: the OcclusionConfig of this chunk (its
     ``max_rays_per_object`` R and ``max_occluded_per_object`` O). objects: OccludedObject with
     leading axis c, ``R + O`` slots (device arrays).
@@ -260,10 +253,9 @@ def _candidate_config(bounds: OcclusionConfig) -> OcclusionConfig:
 
 
 def _pool_config(pool_config: OcclusionConfig) -> OcclusionConfig:
+    # the pool's program also compacts each box's rays, up to max_rays_per_object of them
     return dataclasses.replace(
-        pool_config,
-        max_rays_per_object=_DEFAULT.max_rays_per_object,
-        max_occluded_per_object=_DEFAULT.max_occluded_per_object,
+        pool_config, max_occluded_per_object=_DEFAULT.max_occluded_per_object
     )
 
 
@@ -282,7 +274,6 @@ def _object_config(bounds: OcclusionConfig, rays: int, occluded: int) -> Occlusi
 # ``jax.jit`` so that they nest in a caller's jit (JAX takes compiler options on top-level
 # programs only); these wrap them, one program each as before.
 _candidate_rays = jit(candidate_rays, static_argnames=("config",))
-_ray_pool = jit(ray_pool, static_argnames=("config",))
 _pack_objects = jit(pack_objects, static_argnames=("config",))
 
 
@@ -296,7 +287,8 @@ def _ground(scan_xyz, scan_mask, key, *, ground_config, ground_method):
 
 
 def chunk_rays(pool: RayPool, rows: np.ndarray, n_ray_slots: int) -> BoxRays:
-    """``occjax.occlusion.box_rays`` of the pool's rows ``rows`` (c,), computed on the host.
+    """``occjax.occlusion.box_rays`` of the pool's rows ``rows`` (c,), computed on the host
+    (:func:`occlude_frame` compacts on the device instead; this is the NumPy twin).
 
     The same compaction as the jitted ``box_rays`` (the first ``n_ray_slots`` rays of each box
     in pool order, the same float32 values), in NumPy: it is a few milliseconds of indexing,
@@ -337,8 +329,72 @@ def box_groups(m: int) -> list[tuple[int, int]]:
     return [(g, min(g + BOX_GROUP, m)) for g in range(0, max(int(m), 1), BOX_GROUP)]
 
 
+class StageTimer:
+    """Wall time and transfers of the stages of :func:`occlude_frame` (for the benchmark).
+
+    Passed as ``occlude_frame(..., timer=StageTimer())``, each stage's outputs are waited for,
+    so the stages do not overlap (the untimed call is what training runs). ``seconds``: stage
+    name -> s; ``h2d_bytes`` / ``d2h_bytes`` and ``h2d`` / ``d2h``: bytes and arrays moved
+    between host and device (on the CPU backend mostly views, not copies).
+    """
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+        self.h2d = self.d2h = self.h2d_bytes = self.d2h_bytes = 0
+        self._t = time.perf_counter()
+
+    def stage(self, name: str, outputs=None) -> None:
+        jax.block_until_ready(outputs)
+        t = time.perf_counter()
+        self.seconds[name] = self.seconds.get(name, 0.0) + t - self._t
+        self._t = t
+
+    def moved(self, direction: str, arrays) -> None:
+        leaves = jax.tree_util.tree_leaves(arrays)
+        size = sum(int(np.asarray(a).nbytes) if direction == "d2h" else int(a.nbytes)
+                   for a in leaves)
+        setattr(self, direction, getattr(self, direction) + len(leaves))
+        setattr(self, f"{direction}_bytes", getattr(self, f"{direction}_bytes") + size)
+
+
+def _pool_rays(scan_xyz, scan_mask, boxes, box_mask, ground, cand, config: OcclusionConfig):
+    """``ray_pool`` and each box's compacted rays (``box_rays``, ``min(max_pool_rays,
+    max_rays_per_object)`` slots: every ray a box can keep), and the boxes' needs n_rays,
+    n_steps (M,): the compaction stays on the device, only the needs go to the host."""
+    pool = ray_pool(scan_xyz, scan_mask, boxes, box_mask, ground, cand, config)
+    slots = min(config.max_pool_rays, config.max_rays_per_object)
+    return box_rays(pool, slots), pool.n_rays, pool.n_steps
+
+
+_pool_box_rays = jit(_pool_rays, static_argnames=("config",))
+
+
+def slice_box_rays(
+    box: BoxRays, rows: np.ndarray, n_ray_slots: int, count: int | None = None
+) -> BoxRays:
+    """The rows ``rows`` (c,) of compacted rays ``box`` (host arrays) with ``n_ray_slots`` slots
+    (cut, or padded with empty slots): what ``box_rays(pool, n_ray_slots)`` gives for them, as
+    long as ``box`` has at least the rays each row keeps. Rows from ``count`` on (a chunk's
+    padding) are emptied, so that the packing skips them."""
+    rows = np.asarray(rows)
+    count = len(rows) if count is None else int(count)
+    table = np.asarray(box.rays)
+    width = min(int(n_ray_slots), table.shape[1])
+    out = np.zeros((len(rows), int(n_ray_slots), table.shape[2]), np.float32)
+    out[:count, :width] = table[rows[:count], :width]
+    n_cand, n_lost = np.zeros(len(rows), np.int32), np.zeros(len(rows), np.int32)
+    n_cand[:count] = np.asarray(box.n_cand)[rows[:count]]
+    n_lost[:count] = np.asarray(box.n_lost)[rows[:count]]
+    return BoxRays(rays=out, n_cand=n_cand, n_lost=n_lost)
+
+
 def occlude_frame(
-    points: np.ndarray, boxes: np.ndarray, settings: FrameSettings, key: jax.Array
+    points: np.ndarray,
+    boxes: np.ndarray,
+    settings: FrameSettings,
+    key: jax.Array,
+    timer: StageTimer | None = None,
+    ground: Any = None,
 ) -> FrameOcclusion:
     """Ground and occlusion of one scan and its boxes, capacities on the ladders (host-side).
 
@@ -347,46 +403,65 @@ def occlude_frame(
       boxes: (M, 7) f32 boxes (x, y, z, l, w, h, yaw), velodyne frame, geometric centre.
       settings: ground and occlusion settings (``occlusion`` holds the capacity bounds).
       key: the frame key (:func:`frame_key`); its first split seeds the RANSAC plane ground.
+      timer: optional StageTimer recording each stage's time and the transfers.
+      ground: optional PolarGround / PlaneGround to use instead of fitting one to the scan (e.g.
+        a synthetic scene's true ground); the settings' ground fields are then unused.
     Returns:
       FrameOcclusion. The counts and points of each group of BOX_GROUP boxes (boxes
       ``[16 g, 16 g + 16)``) are those of ``occjax.occlude_scan`` of that group with
       ``settings.occlusion``; only the number of masked slots differs.
     """
+    mark = timer.stage if timer is not None else (lambda name, outputs=None: None)
+    moved = timer.moved if timer is not None else (lambda direction, arrays: None)
     boxes = np.asarray(boxes, np.float32).reshape(-1, 7)
     m = len(boxes)
     scan = pad_scan(points, SCAN_BUCKET)
+    moved("h2d", scan)
+    mark("pad", scan)
     bounds = settings.occlusion
-    ground = _ground(
-        scan.points,
-        scan.mask,
-        key,
-        ground_config=settings.ground,
-        ground_method=settings.ground_method,
-    )
+    if ground is None:
+        ground = _ground(
+            scan.points,
+            scan.mask,
+            key,
+            ground_config=settings.ground,
+            ground_method=settings.ground_method,
+        )
+    mark("ground", ground)
     chunks, pool_rays = [], []
     for start, stop in box_groups(m):
         # every group has BOX_GROUP rows, so the scan-level stages compile once per pool rung
         group, group_mask = pad_boxes(boxes[start:stop], BOX_GROUP)
+        moved("h2d", (group, group_mask))
         cand = _candidate_rays(
             scan.points, scan.mask, group, group_mask, _candidate_config(bounds)
         )
-        pool_config = pool_capacities(bounds, int(jax.device_get(cand.n_candidates)))
+        n_candidates = int(jax.device_get(cand.n_candidates))
+        moved("d2h", cand.n_candidates)
+        mark("candidates")
+        pool_config = pool_capacities(bounds, n_candidates)
         pool_rays.append(pool_config.max_pool_rays)
-        pool = _ray_pool(
+        rays, n_rays, n_steps = _pool_box_rays(
             scan.points, scan.mask, group, group_mask, ground, cand, _pool_config(pool_config)
         )
-        host = jax.device_get(pool)
-        n_rays, n_steps = host.n_rays[: stop - start], host.n_steps[: stop - start]
-        for rows, count, rays, occluded in object_chunks(bounds, n_rays, n_steps):
-            objects = _pack_objects(
-                chunk_rays(host, rows, rays), config=_object_config(bounds, rays, occluded)
-            )
+        host = jax.device_get((rays, n_rays, n_steps))
+        moved("d2h", (rays, n_rays, n_steps))
+        mark("pool")
+        rays, n_rays, n_steps = host[0], host[1][: stop - start], host[2][: stop - start]
+        for rows, count, n_slots, occluded in object_chunks(bounds, n_rays, n_steps):
+            chunk = slice_box_rays(rays, rows, n_slots, count)
+            moved("h2d", chunk)
+            mark("slice")
+            objects = _pack_objects(chunk, config=_object_config(bounds, n_slots, occluded))
+            mark("pack", objects)
             chunks.append(
                 ObjectChunk(
                     rows + np.int32(start),
                     count,
                     dataclasses.replace(
-                        pool_config, max_rays_per_object=rays, max_occluded_per_object=occluded
+                        pool_config,
+                        max_rays_per_object=n_slots,
+                        max_occluded_per_object=occluded,
                     ),
                     objects,
                 )
@@ -400,84 +475,9 @@ def occlude_frame(
         ),
     )
     padded, box_mask = pad_boxes(boxes, padded_box_count(m))
+    moved("h2d", (padded, box_mask))
+    mark("pad")
     return FrameOcclusion(ground, tuple(chunks), padded, box_mask, m, capacities)
-
-
-def _uniform_in_boxes(key, boxes, shape):
-    """(M, P, 3) points drawn uniformly inside each (M, 7) box."""
-    u = jax.random.uniform(key, (*shape, 3), minval=-0.5, maxval=0.5)
-    local = u * boxes[:, None, 3:6]
-    c, s = jnp.cos(boxes[:, 6])[:, None], jnp.sin(boxes[:, 6])[:, None]
-    x = c * local[..., 0] - s * local[..., 1]
-    y = s * local[..., 0] + c * local[..., 1]
-    return jnp.stack([x, y, local[..., 2]], axis=-1) + boxes[:, None, :3]
-
-
-@functools.partial(jax.jit, static_argnames=("num_points", "occluded_fraction", "ray_slots"))
-def sample_objects(
-    objects: OccludedObject,
-    boxes,
-    box_mask,
-    key,
-    *,
-    num_points: int,
-    occluded_fraction: float,
-    index=None,
-    ray_slots: int | None = None,
-) -> dict[str, jax.Array]:
-    """One sample of ``num_points`` points per object and mode (see the module docstring).
-
-    Args:
-      objects: OccludedObject with leading axis M; boxes (M, 7) f32, box_mask (M,) bool.
-      key: the frame key; object i uses ``fold_in(split(key)[1], index[i])``.
-      index: (M,) int32 each row's box number in its frame (default ``arange(M)``; a chunk of
-        the object stage passes its rows).
-      ray_slots: static, optional: the objects' ray slots R (``max_rays_per_object`` of the
-        program that packed them; its measured points lie in slots ``[0, R)``, its occluded
-        ones after). The same samples; the measured side is drawn over those slots only
-        (``occjax.sampling.sample_modes``).
-    Returns:
-      ``points_<mode>`` (M, P, 4) f32 (x, y, z velodyne frame m, o) and ``mask_<mode>`` (M, P)
-      bool for every mode of SAMPLE_MODES.
-    """
-    _, k_objects = jax.random.split(key)
-    if index is None:
-        index = jnp.arange(box_mask.shape[0])
-    keys = jax.vmap(lambda i: jax.random.fold_in(k_objects, i))(jnp.asarray(index, jnp.int32))
-    measured = objects.mask & (objects.source == 0)
-    masks = {
-        "raw": measured,
-        "occ": objects.mask,
-        "occ_self": measured | (objects.mask & (objects.source == SOURCE_SELF)),
-        "occ_obstacle": measured | (objects.mask & (objects.source == SOURCE_OBSTACLE)),
-    }
-    # the modes of an object share its key: one sampler over the stacked masks draws its random
-    # scores once for all modes (sample_modes: the same numbers as a sampler per mode)
-    names = tuple(masks)
-    fractions = jnp.array(
-        [0.0 if mode == "raw" else occluded_fraction for mode in names], jnp.float32
-    )
-    per_object = jax.vmap(
-        lambda k, p, m: sample_modes(k, p, m, num_points, fractions, measured_rows=ray_slots),
-        in_axes=(0, 0, 1),
-    )
-    pts, ok = per_object(keys, objects.points, jnp.stack([masks[mode] for mode in names]))
-    pts, ok = jnp.moveaxis(pts, 1, 0), jnp.moveaxis(ok, 1, 0)  # (modes, M, P, ...)
-    out = {}
-    for i, mode in enumerate(names):
-        out[f"points_{mode}"] = pts[i].astype(jnp.float32)
-        out[f"mask_{mode}"] = ok[i] & box_mask[:, None]
-    occ, occ_mask = out["points_occ"], out["mask_occ"]
-    fill_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
-    fill = jax.vmap(lambda k, b: _uniform_in_boxes(k, b[None], (1, num_points))[0])(
-        fill_keys, boxes
-    )
-    is_occ = (occ[..., 3:] > 0.5) & occ_mask[..., None]
-    out["points_box_fill"] = jnp.concatenate(
-        [jnp.where(is_occ, fill, occ[..., :3]), occ[..., 3:]], axis=-1
-    )
-    out["mask_box_fill"] = occ_mask
-    return out
 
 
 _sample_objects = jit(
@@ -485,16 +485,9 @@ _sample_objects = jit(
 )
 
 
-def empty_samples(num_points: int) -> dict[str, np.ndarray]:
-    """The per-mode sample arrays of a frame without objects."""
-    out = {}
-    for mode in SAMPLE_MODES:
-        out[f"points_{mode}"] = np.zeros((0, num_points, 4), np.float32)
-        out[f"mask_{mode}"] = np.zeros((0, num_points), bool)
-    return out
-
-
-def process_frame(frame: Frame, settings: FrameSettings) -> dict[str, np.ndarray]:
+def process_frame(
+    frame: Frame, settings: FrameSettings, timer: StageTimer | None = None
+) -> dict[str, np.ndarray]:
     """Per-object arrays of one frame's non-DontCare objects, in label order (host NumPy).
 
     Returns a dict with, for M objects: type (M,) str (the KITTI type; class ids are mapped
@@ -502,6 +495,7 @@ def process_frame(frame: Frame, settings: FrameSettings) -> dict[str, np.ndarray
     non-DontCare labels), box (M, 7) f32, n_points / n_obstacle / n_self / overflow (M,) int32
     (measured, obstacle-occluded, self-occluded and dropped points), and the samples
     ``points_<mode>`` (M, P, 4), ``mask_<mode>`` (M, P) of every mode of SAMPLE_MODES.
+    ``timer``: optional StageTimer (:func:`occlude_frame`'s stages, then ``sample``).
     """
     records = frame_objects(frame, 7, "misc")
     m, p = len(records), settings.num_points
@@ -519,7 +513,8 @@ def process_frame(frame: Frame, settings: FrameSettings) -> dict[str, np.ndarray
         )
         return out
     key = frame_key(settings.seed, frame.frame_id)
-    occ = occlude_frame(frame.points, out["box"], settings, key)
+    timed = {} if timer is None else {"timer": timer}
+    occ = occlude_frame(frame.points, out["box"], settings, key, **timed)
     per_chunk = []
     for chunk in occ.chunks:  # samples of each chunk of the object stage, box numbers as keys
         obj = chunk.objects
@@ -541,6 +536,9 @@ def process_frame(frame: Frame, settings: FrameSettings) -> dict[str, np.ndarray
         }
         per_chunk.append({**samples, **counts})
     host = jax.device_get(per_chunk)
+    if timer is not None:
+        timer.moved("d2h", per_chunk)
+        timer.stage("sample")
     for name in host[0]:
         like = np.asarray(host[0][name])
         values = np.zeros((m, *like.shape[1:]), like.dtype)

@@ -76,7 +76,7 @@ import jax
 import jax.numpy as jnp
 
 from occjax import ray_box, ray_ground
-from occjax.xla_cpu import any_rows, cumsum, first_true, materialize
+from occjax.xla_cpu import cumsum, first_true, materialize
 
 SOURCE_MEASURED, SOURCE_OBSTACLE, SOURCE_SELF = 0, 1, 2
 
@@ -247,10 +247,27 @@ def _coarse_rows(x, y, z, r, valid, boxes, box_ok):
     return ray_box.coarse(col, x, y, z, r) & valid & box_ok[:, None]
 
 
+def _for_boxes(use, body, init):
+    """``body(i, carry)`` over the rows i where ``use`` (M,) bool holds, in order: a loop whose
+    trip count is the data's, so padded (masked) rows cost nothing."""
+    idx, _, n = first_true(use, use.shape[0])
+    return jax.lax.fori_loop(0, n, lambda j, carry: body(idx[j], carry), init)
+
+
+def _box_row(cols, i):
+    """Box i's constants (scalars) of the per-box constants ``cols``."""
+    return jax.tree_util.tree_map(lambda v: v[i], cols)
+
+
 def _candidates(scan_xyz, scan_mask, boxes, box_mask, config: OcclusionConfig) -> Candidates:
     x, y, z, r, _, valid, box_ok = _scan_arrays(scan_xyz, scan_mask, boxes, box_mask, config)
-    coarse = _coarse_rows(x, y, z, r, valid, boxes, box_ok)
-    rank = cumsum(any_rows(coarse).astype(jnp.int32))
+    cols = ray_box.box_constants(jnp.asarray(boxes, jnp.float32).reshape(-1, 7))
+
+    def add_box(i, hit):
+        return hit | ray_box.coarse(_box_row(cols, i), x, y, z, r)
+
+    hit = _for_boxes(box_ok, add_box, jnp.zeros(x.shape, bool)) & valid
+    rank = cumsum(hit.astype(jnp.int32))
     return Candidates(rank=rank, n_candidates=rank[-1])
 
 
@@ -282,12 +299,21 @@ def _ray_pool(
     px, py, pz, step_over_dist = pool[:, 0], pool[:, 1], pool[:, 2], pool[:, 3]
     pdist = config.step / step_over_dist
     ok = pool_ok & box_ok[:, None]
-    col = jax.tree_util.tree_map(lambda v: v[:, None], ray_box.box_constants(boxes))
-    inside_p = ray_box.inside(col, px, py, pz) & ok  # (M, pool_size)
-    near_p = (ray_box.inside(col, px, py, pz, config.self_margin) & ok) | inside_p
-    first, last = ray_box.step_range(col, px, py, pz, step_over_dist)
-    last = jnp.where(ok, last, -1.0)
-    inside_p, near_p, first, last = materialize((inside_p, near_p, first, last), n_pool)
+    cols = ray_box.box_constants(boxes)
+
+    def add_box(i, rows):  # box i's row of the (M, pool_size) arrays; masked boxes stay empty
+        bx = _box_row(cols, i)
+        inside_i = ray_box.inside(bx, px, py, pz) & pool_ok
+        near_i = (ray_box.inside(bx, px, py, pz, config.self_margin) & pool_ok) | inside_i
+        first_i, last_i = ray_box.step_range(bx, px, py, pz, step_over_dist)
+        last_i = jnp.where(pool_ok, last_i, -1.0)
+        row = (inside_i, near_i, first_i, last_i)
+        return tuple(a.at[i].set(v) for a, v in zip(rows, row, strict=True))
+
+    shape = (boxes.shape[0], pool_size)
+    empty = (jnp.zeros(shape, bool), jnp.zeros(shape, bool), jnp.ones(shape, jnp.float32),
+             jnp.full(shape, -1.0, jnp.float32))
+    inside_p, near_p, first, last = _for_boxes(box_ok, add_box, empty)
     stop, unresolved = ray_ground.pool_stops(ground, px, py, pz, pdist, first, last, ok, config)
     last = materialize(jnp.where(unresolved, -1.0, jnp.minimum(last, stop)), n_pool)
     n_lost = n_lost + jnp.sum(unresolved, axis=1).astype(jnp.int32)
@@ -333,35 +359,32 @@ class BoxRays(NamedTuple):
 
 def _box_rays(pool: RayPool, n_ray_slots: int) -> BoxRays:
     """The first ``n_ray_slots`` rays of each box (P in the box, or some step in it), in pool
-    order. Written for the whole batch of boxes at once rather than vmapped: XLA:CPU runs the
-    flat forms of the scans and gathers here several times faster."""
+    order (a cumulative count, scatter and gather per box; boxes without rays are skipped)."""
     n_boxes, pool_size = pool.inside.shape
     f32, i32 = jnp.float32, jnp.int32
-    rows = jnp.arange(n_boxes, dtype=i32)[:, None]
     has_steps = pool.first <= pool.last
     flags = pool.inside | has_steps
-    rank = cumsum(flags.astype(i32), axis=1) - 1  # (n_boxes, pool_size)
-    n_cand = rank[:, -1] + 1
-    target = jnp.where(
-        flags & (rank < n_ray_slots), rows * n_ray_slots + rank, n_boxes * n_ray_slots
-    )
-    idx = (
-        jnp.zeros((n_boxes * n_ray_slots,), i32)
-        .at[target.reshape(-1)]
-        .set(jnp.tile(jnp.arange(pool_size, dtype=i32), n_boxes), mode="drop")
-        .reshape(n_boxes, n_ray_slots)
-    )
-    ray_ok = jnp.arange(n_ray_slots, dtype=i32)[None] < n_cand[:, None]
-    idx = jnp.where(ray_ok, idx, 0)
+    n_cand = jnp.sum(flags, axis=1).astype(i32)
     count = jnp.where(has_steps, pool.last - pool.first + 1.0, 0.0)
-    per_box = jnp.stack(
-        [pool.first, count, pool.inside.astype(f32), pool.near.astype(f32)], axis=-1
-    )  # (n_boxes, pool_size, 4)
-    rays = jnp.concatenate(
-        [pool.rays[idx], _rows(per_box, idx)], axis=-1
-    )  # (n_boxes, n_ray_slots, 8)
-    rays = jnp.where(ray_ok[..., None], rays, 0.0)
-    return BoxRays(rays=rays, n_cand=n_cand.astype(i32), n_lost=pool.n_lost)
+    slots = jnp.arange(n_ray_slots, dtype=i32)
+
+    def add_box(i, rays):
+        rank = cumsum(flags[i].astype(i32)) - 1
+        target = jnp.where(flags[i] & (rank < n_ray_slots), rank, n_ray_slots)
+        idx = jnp.zeros((n_ray_slots,), i32).at[target].set(
+            jnp.arange(pool_size, dtype=i32), mode="drop"
+        )
+        ray_ok = slots < n_cand[i]
+        idx = jnp.where(ray_ok, idx, 0)
+        per_ray = jnp.stack(
+            [pool.first[i], count[i], pool.inside[i].astype(f32), pool.near[i].astype(f32)],
+            axis=-1,
+        )  # (pool_size, 4)
+        row = jnp.concatenate([pool.rays[idx], per_ray[idx]], axis=-1)  # (n_ray_slots, 8)
+        return rays.at[i].set(jnp.where(ray_ok[:, None], row, 0.0))
+
+    rays = _for_boxes(n_cand > 0, add_box, jnp.zeros((n_boxes, n_ray_slots, 8), f32))
+    return BoxRays(rays=rays, n_cand=n_cand, n_lost=pool.n_lost)
 
 
 def _objects(pool: RayPool, config: OcclusionConfig) -> OccludedObject:
@@ -373,7 +396,25 @@ def _objects(pool: RayPool, config: OcclusionConfig) -> OccludedObject:
 def _pack(box: BoxRays, config: OcclusionConfig) -> OccludedObject:
     """Every box's OccludedObject from its compacted rays (the second half of stage 3; it reads
     ``max_rays_per_object`` off ``box.rays``, and ``max_steps_per_ray`` and
-    ``max_occluded_per_object`` off ``config``)."""
+    ``max_occluded_per_object`` off ``config``). One box at a time, only the boxes with rays
+    (or lost rays): the others' objects are empty, all zeros."""
+
+    def one(i):
+        return jax.tree_util.tree_map(lambda v: jax.lax.dynamic_slice_in_dim(v, i, 1), box)
+
+    def add_box(i, out):
+        obj = _pack_rows(one(i), config)
+        return jax.tree_util.tree_map(
+            lambda a, v: jax.lax.dynamic_update_slice_in_dim(a, v, i, 0), out, obj
+        )
+
+    shapes = jax.eval_shape(lambda b: _pack_rows(b, config), box)
+    empty = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), shapes)
+    return _for_boxes((box.n_cand > 0) | (box.n_lost > 0), add_box, empty)
+
+
+def _pack_rows(box: BoxRays, config: OcclusionConfig) -> OccludedObject:
+    """:func:`_pack` of every row of ``box`` at once."""
     max_steps, n_occ_slots = config.max_steps_per_ray, config.max_occluded_per_object
     n_boxes, n_ray_slots = box.rays.shape[:2]
     f32, i32 = jnp.float32, jnp.int32

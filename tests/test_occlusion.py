@@ -36,6 +36,7 @@ from occjax.frame import (
     occlude_frame,
     padded_box_count,
     pool_capacities,
+    slice_box_rays,
 )
 from occjax.ground import PlaneGround, ground_height
 from occjax.occlusion import (
@@ -255,8 +256,10 @@ def test_frames_of_many_boxes_run_in_groups(real):
 
 
 def test_host_ray_compaction_equals_box_rays(real):
-    """occlude_frame compacts each chunk's rays on the host (chunk_rays); the jitted box_rays of
-    occlude_scan gives the same arrays, also where a box has more rays than slots."""
+    """occlude_frame compacts every box's rays on the device once, with all the pool's slots,
+    and slices each chunk's rows to its slots (slice_box_rays); chunk_rays is the NumPy twin of
+    the compaction. Both give the arrays of the jitted box_rays of those rows, also where a box
+    has more rays than slots; a chunk's padding rows (from ``count`` on) are emptied."""
     frame, boxes, ground, _, _, _ = real["000010"]
     scan = pad_scan(frame.points)
     padded, box_mask = pad_boxes(boxes, 16)
@@ -267,11 +270,17 @@ def test_host_ray_compaction_equals_box_rays(real):
     per_box = ("inside", "near", "first", "last", "n_lost", "n_rays", "n_steps")
     sub = pool._replace(**{name: getattr(pool, name)[rows] for name in per_box})
     assert int(np.asarray(host.n_rays)[rows].max()) > 64
+    every = jax.device_get(box_rays(pool, CFG.max_pool_rays))
     for slots in (64, 2048):
         want = jax.device_get(box_rays(sub, slots))
         got = chunk_rays(host, rows, slots)
+        sliced = slice_box_rays(every, rows, slots)
         for name in BoxRays._fields:
             np.testing.assert_array_equal(getattr(got, name), getattr(want, name), name)
+            np.testing.assert_array_equal(getattr(sliced, name), getattr(want, name), name)
+    padded_chunk = slice_box_rays(every, rows, 64, count=3)
+    np.testing.assert_array_equal(padded_chunk.rays[:3], jax.device_get(box_rays(sub, 64)).rays[:3])
+    assert not padded_chunk.rays[3:].any() and not padded_chunk.n_cand[3:].any()
 
 
 def test_self_margin_only_moves_points_between_sources(real):
