@@ -8,8 +8,9 @@ from occjax.bench import occlusion as bench
 
 
 def test_bench_occlusion_smoke(kitti_root, capsys):
+    # the frozen f3bb188 baseline compiles ~1 min: left to the benchmark itself
     argv = ["--kitti", str(kitti_root), "--frames", "1", "--reference-frames", "1",
-            "--repeats", "1", "--json"]
+            "--repeats", "1", "--json", "--no-baseline"]
     assert bench.main(argv) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for key in ("ms_per_frame", "reference_ms_per_frame", "speedup", "frames", "objects",
@@ -21,3 +22,13 @@ def test_bench_occlusion_smoke(kitti_root, capsys):
     assert out["speedup"] > 1
     # what is timed is what preprocessing runs
     assert out["timed_function"] == "occjax.frame.occlude_frame"
+    # the split of a frame's time: every stage measured, and together about the whole frame
+    stages = out["stage_ms_per_frame"]
+    for name in ("pad_and_h2d", "ground_first_pass", "ground_second_pass", "candidates", "pool",
+                 "slice", "pack", "sample"):
+        assert name in stages
+    assert stages["ground_first_pass"] > 0 and stages["pool"] > 0 and stages["pack"] > 0
+    moved = out["transfers_per_frame"]
+    assert moved["h2d"] >= 3 and moved["d2h"] >= 2  # scan + boxes in; the needs and rays out
+    assert moved["h2d_bytes"] > 100_000 * 16  # the padded scan (N' x 4 f32) at least
+    assert out["speedup_vs_baseline"] != out["speedup_vs_baseline"]  # NaN without the baseline

@@ -1,20 +1,36 @@
-"""Benchmark: ground + occlusion of every labelled object of real scans, against NumPy.
+"""Benchmark: ground + occlusion of every labelled object of real scans, against a fixed
+baseline and the literal NumPy reference.
 
-``python -m occjax.bench occlusion [--kitti ROOT] [--json] [--frames N] [--reference-frames R]``
+``python -m occjax.bench occlusion [--kitti ROOT] [--json] [--frames N] [--reference-frames R]
+[--repeats K] [--no-baseline]``
 
 For each of the first N frames of ROOT (default ``../shared/kitti`` beside the repository where
 present, else a synthetic dataset from ``occjax.synthetic.generate_dataset``):
-``occjax.frame.occlude_frame`` -- the function training's preprocessing calls, with its capacity
-ladders -- is timed per frame (median of ``--repeats``; ground + occlusion, padding and transfer
-included) after a first pass that compiles every shape (``compile_s``, ``programs``). The literal
-NumPy reference (``occjax.reference.reference_counts``: march every ray until below the ground or
-past max_range, with the ground from the same fitted model) runs on the first R frames and its
-counts are compared with the JAX ones.
+
+* ``occjax.frame.occlude_frame`` -- the function training's preprocessing calls, with its
+  capacity ladders -- is timed per frame (median of ``--repeats``; ground + occlusion, padding
+  and transfers included: ``ms_per_frame`` is the mean over frames of those medians) after a
+  first pass that compiles every shape (``compile_s``, ``programs``);
+* the fixed baseline (``occjax.bench.baseline_f3bb188.baseline_frame``: a frozen copy of the
+  per-frame path of commit f3bb188, its own ground and occlusion) is timed the same way in the
+  same run, each repeat right after occlude_frame's (``baseline_ms_per_frame``,
+  ``speedup_vs_baseline`` = baseline / occlude_frame, both means over the same frames);
+* the split of a frame's time (``stage_ms_per_frame``, mean over frames and repeats) comes from
+  separate runs that wait for each stage (``occjax.frame.StageTimer``): padding and transfer to
+  the device, the ground's first pass (the fit without ``second_pass``, timed on its own) and
+  the rest of the ground fit (``ground_second_pass``: the full fit less the first pass), the
+  candidate rays, the pool with each box's compacted rays, the host-side slicing of those rows
+  per chunk, the packing, and the samples of ``occjax.frame.process_frame``; with the
+  host<->device transfers per frame (``transfers_per_frame``; on the CPU backend mostly views);
+* the literal NumPy reference (``occjax.reference.reference_counts``: march every ray until below
+  the ground or past max_range, with the ground from the same fitted model) runs on the first R
+  frames and its counts are compared with the JAX ones (``reference_abs_count_diff``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import tempfile
@@ -26,7 +42,7 @@ import numpy as np
 
 from occjax.data.dataset import frame_objects, list_frames
 from occjax.data.kitti import load_frame
-from occjax.frame import FrameSettings, frame_key, occlude_frame
+from occjax.frame import FrameSettings, StageTimer, frame_key, occlude_frame, process_frame
 from occjax.reference import reference_counts
 
 REPO = Path(__file__).resolve().parents[2]
@@ -70,6 +86,52 @@ def _jax_frame(frame_id: str, points, boxes, settings: FrameSettings):
     return occ, time.perf_counter() - t0
 
 
+def _baseline_frame(points, boxes):
+    """Seconds of the frozen f3bb188 path on one frame (imported on first use: its module
+    compiles nothing until called)."""
+    from occjax.bench.baseline_f3bb188 import baseline_frame
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(baseline_frame(points, boxes))
+    return time.perf_counter() - t0
+
+
+def _first_pass_ground(frame_id: str, points, settings: FrameSettings) -> float:
+    """Seconds of the ground fit of one frame without its second pass."""
+    from occjax.data.dataset import pad_scan
+    from occjax.frame import SCAN_BUCKET, _ground
+
+    first = dataclasses.replace(settings.ground, second_pass=False)
+    scan = pad_scan(points, SCAN_BUCKET)
+    key = frame_key(settings.seed, frame_id)
+    t0 = time.perf_counter()
+    jax.block_until_ready(_ground(scan.points, scan.mask, key, ground_config=first,
+                                  ground_method=settings.ground_method))
+    return time.perf_counter() - t0
+
+
+def stage_split(loaded, settings: FrameSettings, repeats: int) -> dict:
+    """Mean ms per frame of each stage (see the module docstring) and the transfers."""
+    for frame_id, frame, _ in loaded:  # compile the programs only the split uses
+        process_frame(frame, settings)
+        _first_pass_ground(frame_id, frame.points, settings)
+    timer, first = StageTimer(), 0.0
+    for _ in range(repeats):
+        for frame_id, frame, _ in loaded:
+            timer._t = time.perf_counter()
+            process_frame(frame, settings, timer)
+            first += _first_pass_ground(frame_id, frame.points, settings)
+    n = repeats * len(loaded)
+    ms = {name: 1000 * sec / n for name, sec in timer.seconds.items()}
+    ground = ms.pop("ground", 0.0)
+    ordered = {"pad_and_h2d": ms.pop("pad", 0.0), "ground_first_pass": 1000 * first / n}
+    ordered["ground_second_pass"] = ground - ordered["ground_first_pass"]
+    ordered.update(ms)
+    transfers = {"h2d": timer.h2d / n, "h2d_bytes": timer.h2d_bytes / n,
+                 "d2h": timer.d2h / n, "d2h_bytes": timer.d2h_bytes / n}
+    return {"stage_ms_per_frame": ordered, "transfers_per_frame": transfers}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m occjax.bench occlusion")
     parser.add_argument("--kitti", type=Path, default=None, help="KITTI object root")
@@ -79,16 +141,20 @@ def main(argv=None) -> int:
                         help="frames (first R) the NumPy reference runs on (default: all; "
                              "about 1.2 s per frame)")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--no-baseline", action="store_true",
+                        help="skip the frozen f3bb188 baseline (it compiles ~1 min)")
     args = parser.parse_args(argv)
     root = args.kitti if args.kitti is not None else default_root()
     settings = FrameSettings()
     config = settings.occlusion
-    frames = []
+    frames, loaded = [], []
     for frame_id in list_frames(root)[: args.frames]:
         frame = load_frame(root, frame_id)
         objs = frame_objects(frame)
         if objs:
-            frames.append((frame_id, frame.points, np.array([o.box for o in objs], np.float32)))
+            boxes = np.array([o.box for o in objs], np.float32)
+            frames.append((frame_id, frame.points, boxes))
+            loaded.append((frame_id, frame, boxes))
     if not frames:
         raise SystemExit(f"no labelled frames under {root}")
 
@@ -99,14 +165,28 @@ def main(argv=None) -> int:
     compile_s = time.perf_counter() - t0
     programs = count_programs() - programs0
 
-    ms, results = [], []
-    for frame_id, points, boxes in frames:
-        times = []
+    baseline = not args.no_baseline
+    if baseline:
+        t0 = time.perf_counter()
+        programs0 = count_programs()
+        for _, points, boxes in frames:
+            _baseline_frame(points, boxes)
+        baseline_compile_s = time.perf_counter() - t0
+        baseline_programs = count_programs() - programs0
+
+    ms, base_ms, results = [], [], []
+    for frame_id, points, boxes in frames:  # occlude_frame and the baseline alternated
+        times, base_times = [], []
         for _ in range(args.repeats):
             occ, seconds = _jax_frame(frame_id, points, boxes, settings)
             times.append(seconds)
+            if baseline:
+                base_times.append(_baseline_frame(points, boxes))
         ms.append(float(1000 * np.median(times)))
+        if baseline:
+            base_ms.append(float(1000 * np.median(base_times)))
         results.append((occ.ground, jax.device_get(occ.objects)))
+    split = stage_split(loaded, settings, args.repeats)
 
     ref_ms, ref_objects, diffs = [], 0, []
     n_ref = len(frames) if args.reference_frames is None else args.reference_frames
@@ -136,6 +216,15 @@ def main(argv=None) -> int:
         "timed_function": TIMED,
         "compile_s": compile_s,
         "programs": programs,
+        **split,
+        "baseline": "occjax.bench.baseline_f3bb188.baseline_frame (frozen f3bb188 path)",
+        "baseline_ms_per_frame": float(np.mean(base_ms)) if baseline else float("nan"),
+        "baseline_ms_per_frame_median": float(np.median(base_ms)) if baseline else float("nan"),
+        "baseline_ms_per_frame_max": float(np.max(base_ms)) if baseline else float("nan"),
+        "speedup_vs_baseline": (float(np.mean(base_ms) / np.mean(ms)) if baseline
+                                else float("nan")),
+        "baseline_compile_s": baseline_compile_s if baseline else float("nan"),
+        "baseline_programs": baseline_programs if baseline else 0,
         "reference_frames": n_ref,
         "reference_objects": ref_objects,
         "reference_ms_per_frame": reference_ms,
@@ -148,8 +237,9 @@ def main(argv=None) -> int:
         "n_occluded_points": int(sum(
             int(np.asarray(o.n_obstacle).sum() + np.asarray(o.n_self).sum()) for _, o in results
         )),
-        "note": (f"timings are {TIMED} (ground + occlusion, as preprocessing runs it); the "
-                 f"NumPy reference ran on the first {n_ref} of {len(frames)} frames, speedup "
+        "note": (f"timings are {TIMED} (ground + occlusion, as preprocessing runs it) and the "
+                 "frozen f3bb188 baseline, alternated per repeat in one process; the NumPy "
+                 f"reference ran on the first {n_ref} of {len(frames)} frames, speedup "
                  "compares the same frames"),
     }
     if args.json:
