@@ -9,19 +9,35 @@ O(T) instead of a Cholesky solve. ``occjax.ground`` (module docstring, step 3) s
 polar model uses it; ``tests/test_ground.py`` checks it against a dense NumPy GP.
 
 Covariances are carried as their entries ((c00, c01, c11) for a symmetric 2 x 2, (a00, a01, a10,
-a11) for a transition) so that every operation vectorises over sectors. ``config`` is a
-``occjax.ground.GroundConfig`` (its GP, gate and second-pass fields).
+a11) for a transition) so that every operation vectorises over sectors. ``config`` is any object
+with the fields of :class:`GPSettings` (``occjax.ground.GroundConfig`` is one), so this module
+needs nothing of the ground module above it.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
 
-if TYPE_CHECKING:
-    from occjax.ground import GroundConfig
+class GPSettings(Protocol):
+    """The numbers of the ground profile this module reads (``occjax.ground.GroundConfig``
+    has them all; see its docstring for their meaning). Lengths in m."""
+
+    height_std: float
+    slope_std: float
+    slope_length: float
+    noise_std: float
+    gate_sigmas: float
+    gate_min: float
+    gate_max: float
+    gate_max_below: float
+    gate_min_below: float
+    sensor_height: float
+    seed_tolerance: float
+    obstacle_gate_up: float
+    second_pass: bool
 
 
 def _transition(delta, slope_std: float, slope_length: float):
@@ -71,7 +87,7 @@ class Kalman(NamedTuple):
     acc: jax.Array
 
 
-def kalman(loc, yz, om, config: GroundConfig, gate: bool) -> Kalman:
+def kalman(loc, yz, om, config: GPSettings, gate: bool) -> Kalman:
     """Kalman filter (near to far, optionally gated) and RTS smoother over the leading axis.
 
     loc: (T, ...) ranges; yz: (T, ...) heights minus the prior mean; om: (T, ...) observations.
@@ -160,7 +176,7 @@ def _rts_step(mf, pf, mp_n, pp_n, g, ms_n, ps_n):
     return m, p
 
 
-def gp_filter_smoother(loc, obs_z, obs_mask, config: GroundConfig, gate: bool = True):
+def gp_filter_smoother(loc, obs_z, obs_mask, config: GPSettings, gate: bool = True):
     """Exact Matern-3/2 GP regression of height over range by Kalman filtering + RTS smoothing,
     with INSAC-style gating of the observations in the filter pass (near to far).
 
@@ -177,14 +193,14 @@ def gp_filter_smoother(loc, obs_z, obs_mask, config: GroundConfig, gate: bool = 
     return mv(k.ms[0] - config.sensor_height), mv(jnp.maximum(k.ps[0], 0.0)), mv(k.acc)
 
 
-def _time_first(loc, obs_z, obs_mask, config: GroundConfig):
+def _time_first(loc, obs_z, obs_mask, config: GPSettings):
     loc = jnp.moveaxis(jnp.asarray(loc, jnp.float32), -1, 0)
     yz = jnp.moveaxis(jnp.asarray(obs_z, jnp.float32), -1, 0) + config.sensor_height
     om = jnp.moveaxis(jnp.asarray(obs_mask, bool), -1, 0)
     return loc, yz, om
 
 
-def two_sided_gate(yz, om, obstacle, k: Kalman, config: GroundConfig):
+def two_sided_gate(yz, om, obstacle, k: Kalman, config: GPSettings):
     """Second-pass gate: every observation against the first pass's posterior without it.
 
     The leave-one-out posterior of an accepted observation removes its own Gaussian factor from
@@ -207,7 +223,7 @@ def two_sided_gate(yz, om, obstacle, k: Kalman, config: GroundConfig):
     return om & (res <= g_up) & (res >= -g_down)
 
 
-def refit(loc, yz, om, ob, first: Kalman, config: GroundConfig) -> Kalman:
+def refit(loc, yz, om, ob, first: Kalman, config: GPSettings) -> Kalman:
     """The refit after the first (gated) pass ``first``, with ``config.second_pass`` (else
     ``first`` itself). The reference posterior of the gate is the GP of the first pass's accepted
     observations less the obstacle cells (several object cells in a row would otherwise hold
@@ -222,7 +238,7 @@ def refit(loc, yz, om, ob, first: Kalman, config: GroundConfig) -> Kalman:
     return kalman(loc, yz, two_sided_gate(yz, om, ob, ref, config), config, gate=False)
 
 
-def ground_profile(loc, obs_z, obs_mask, config: GroundConfig, obstacle=None):
+def ground_profile(loc, obs_z, obs_mask, config: GPSettings, obstacle=None):
     """The ground fit of one profile (or a batch): the gated GP (``gp_filter_smoother``), then,
     with ``config.second_pass``, every observation gated again against that posterior without it
     (``two_sided_gate``: ground beyond a gap or an object counts as much as ground before it;
@@ -237,7 +253,7 @@ def ground_profile(loc, obs_z, obs_mask, config: GroundConfig, obstacle=None):
     return mv(k.ms[0] - config.sensor_height), mv(jnp.maximum(k.ps[0], 0.0)), mv(k.acc)
 
 
-def posterior_at(k: Kalman, loc, centres, config: GroundConfig):
+def posterior_at(k: Kalman, loc, centres, config: GPSettings):
     """Smoothed height mean and variance at the bin centres of a (B + 1, S) chain: location 0 the
     start, location b + 1 bin b's prototype (or its centre). Each centre lies between two
     consecutive locations (or beyond the last one); its smoothed state is the RTS step through

@@ -7,14 +7,15 @@ it the ground height is linear in t = L + k s on each piece of the ground model 
 first and after the last, blended between the two nearest sectors as ``ground_height`` does), so
 the first step below each piece is solved exactly, with no marching: :func:`first_below_full` over
 the whole ray, :func:`pool_stops` over a window of pieces for the pooled rays of
-``occjax.occlusion.ray_pool`` (the few long rays get every piece). ``config`` is an
-``occjax.occlusion.OcclusionConfig`` (``step``, ``max_range``, ``ground_window``,
-``max_long_rays``). ``occjax.reference.march`` is the literal check.
+``occjax.occlusion.ray_pool`` (the few long rays get every piece). ``config`` is any object with
+the fields of :class:`RaySettings` (``occjax.occlusion.OcclusionConfig`` is one, so this module
+needs nothing of the occlusion module above it). ``occjax.reference.march`` is the literal
+check.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -22,8 +23,16 @@ import jax.numpy as jnp
 from occjax.ground import PlaneGround, PolarGround, sector_weights
 from occjax.xla_cpu import any_rows, cumsum, first_true, materialize, min_cols
 
-if TYPE_CHECKING:
-    from occjax.occlusion import OcclusionConfig
+
+class RaySettings(Protocol):
+    """The numbers of the occlusion model this module reads (``occjax.occlusion.OcclusionConfig``
+    has them; see its docstring): step s and max_range (m), ground_window (pieces) and
+    max_long_rays (rays)."""
+
+    step: float
+    max_range: float
+    ground_window: int
+    max_long_rays: int
 
 
 def first_below_linear(a, b, t_lo, t_hi, dist, step):
@@ -119,13 +128,13 @@ def first_below_full(ground, x, y, z, dist, step):
     )
 
 
-def last_valid_step(k_ground, dist, config: OcclusionConfig):
+def last_valid_step(k_ground, dist, config: RaySettings):
     """Last valid step (f32) from the first below-ground step and max_range."""
     k_range = jnp.floor((config.max_range - dist) / config.step)
     return jnp.clip(jnp.minimum(k_ground - 1.0, k_range), 0.0, 2.0**30)
 
 
-def pool_stops(ground, px, py, pz, dist, first, last, ok, config: OcclusionConfig):
+def pool_stops(ground, px, py, pz, dist, first, last, ok, config: RaySettings):
     """Last valid step (C,) f32 of the pooled rays, and (M, C) bool: unresolved (overflow).
 
     Only the steps up to each ray's last in-box step (any box) matter. For the polar model the
