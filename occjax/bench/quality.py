@@ -6,8 +6,8 @@
 A synthetic scene is known completely, so for every labelled object we have its *hidden surface*:
 cast alone (nothing in front, the ground kept), the sensor would measure it at points that, in the
 scene, something else hides (``groundtruth/<id>.npz`` ``hidden_points``, noise-free, one per lidar
-ray). The augmentation (:func:`occjax.occlusion.occlude_scan` on the scan with the labelled boxes
-and a ground model fitted to the scan, as the training pipeline runs it) adds *occluded points*
+ray). The augmentation (:func:`occjax.frame.occlude_frame` of the scan with the labelled boxes and
+a ground model fitted to the scan: the per-frame path preprocessing runs) adds *occluded points*
 (o = 1) inside each box. Two measures, per class and per KITTI occlusion level:
 
 * recall of the hidden surface: the share of hidden points within one step ``s`` (the occlusion
@@ -39,8 +39,6 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
-SCAN_BUCKET = 32768
-MIN_BOXES = 16
 CHANCE_SAMPLES = 4096
 
 
@@ -196,14 +194,6 @@ def true_polar_ground(terrain: np.ndarray, config):
     )
 
 
-def _pad(a: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    out = np.zeros((n, *a.shape[1:]), np.float32)
-    out[: len(a)] = a
-    mask = np.zeros(n, bool)
-    mask[: len(a)] = True
-    return out, mask
-
-
 def evaluate_frame(
     root,
     frame_id: str,
@@ -218,12 +208,11 @@ def evaluate_frame(
     ``ground``: "gp" or "plane" (fitted to the scan with occjax.ground.fit), "true" (the true
     ground on the GP model's grid), or a ground model (PolarGround / PlaneGround) to use as is.
     """
-    import jax
-
     from occjax import ground as gr
     from occjax import occlusion
     from occjax.data.boxes import labels_to_boxes
     from occjax.data.kitti import load_frame
+    from occjax.frame import FrameSettings, frame_key, occlude_frame
     from occjax.synthetic import load_groundtruth
 
     ground_config = ground_config or gr.GroundConfig()
@@ -234,18 +223,21 @@ def evaluate_frame(
     if not labels:
         return []
     boxes = labels_to_boxes(labels, frame.calib)
-    n_pad = -(-len(frame.points) // SCAN_BUCKET) * SCAN_BUCKET
-    m_pad = max(MIN_BOXES, 1 << int(np.ceil(np.log2(len(boxes)))))
-    xyz, xyz_mask = _pad(frame.points[:, :3], n_pad)
-    bxs, box_mask = _pad(boxes, m_pad)
-    key = jax.random.fold_in(jax.random.key(seed), int(frame_id))
+    settings = FrameSettings(
+        ground=ground_config,
+        ground_method=ground if ground in ("gp", "plane") else "gp",
+        occlusion=occlusion_config,
+        seed=seed,
+    )
     if not isinstance(ground, str):
         model = ground
     elif ground == "true":
         model = true_polar_ground(gt["terrain"], ground_config)
     else:
-        model = gr.fit(xyz, xyz_mask, ground_config, key=key, method=ground)
-    occ = occlusion.occlude_scan(xyz, xyz_mask, bxs, box_mask, model, occlusion_config)
+        model = None  # fitted by occlude_frame, as preprocessing does
+    occ = occlude_frame(
+        frame.points, boxes, settings, frame_key(seed, frame_id), ground=model
+    ).objects
     pts, src, msk = np.asarray(occ.points), np.asarray(occ.source), np.asarray(occ.mask)
     overflow = np.asarray(occ.n_overflow)
     rng = np.random.default_rng([seed, int(frame_id)])
