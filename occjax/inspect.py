@@ -1,6 +1,7 @@
 """Inspector: measured and occluded point counts of every labelled object of KITTI frames.
 
-``python -m occjax.inspect KITTI_ROOT [--split training] [--frames ID ...] [--json] [--plot DIR]``
+``python -m occjax.inspect KITTI_ROOT [--split training] [--frames ID ...] [--json] [--plot DIR]
+[--html OUT.html]``
 
 One record per non-DontCare object, in label-file order (frame by frame): the frame id, the
 object's index among the frame's non-DontCare labels, its type and KITTI occlusion label, the
@@ -9,7 +10,10 @@ itself (``occjax.occlusion``, ground from ``occjax.ground.fit_ground``), the est
 height under the box centre and the box's bottom height (velodyne frame, m). ``--json`` prints one
 JSON object per line, else a table; a summary (Spearman rank correlation of the obstacle-occluded
 fraction with the KITTI occlusion label 0-2) goes to stderr. ``--plot DIR`` writes one PNG per
-object: bird's-eye and side views with the points coloured by source. ``--self-margin M`` sets
+object: bird's-eye and side views with the points coloured by source. ``--html OUT.html`` (with
+one ``--frames ID``) writes the frame's 3D view, one self-contained page (``occjax.view3d``: scan,
+estimated ground, boxes, each object's measured / obstacle- / self-occluded points; on a synthetic
+frame also the exact terrain). ``--self-margin M`` sets
 ``OcclusionConfig.self_margin`` (0: the paper's literal obstacle / self split).
 """
 
@@ -21,6 +25,7 @@ import json
 import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -31,28 +36,45 @@ from occjax.data.kitti import KittiFormatError, load_frame
 from occjax.frame import FrameSettings, frame_key, occlude_frame
 from occjax.ground import ground_height
 from occjax.occlusion import OccludedObject
+from occjax.synthetic.generate import groundtruth_path, load_groundtruth
 
 DEFAULT_SETTINGS = FrameSettings()
 FIELDS = ("frame", "index", "type", "kitti_occluded", "n_points", "n_occluded_obstacle",
           "n_occluded_self", "ground_z", "box_bottom_z")
 
 
-def frame_records(root, frame_id: str, split: str = "training", *,
-                  settings: FrameSettings = DEFAULT_SETTINGS, keep: bool = False):
-    """Records (dicts with FIELDS and a few more) of one frame's objects, in label order, from
-    ``occjax.frame.occlude_frame`` (the training path's ground and occlusion).
+class InspectedFrame(NamedTuple):
+    """One frame through ``occjax.frame.occlude_frame`` (host arrays).
 
-    With ``keep``, also returns the frame's points, boxes and OccludedObject (for plots).
+    records: one dict per non-DontCare object (FIELDS and a few more), in label order.
+    points: (N, 4) f32 scan. boxes: (M, 7) f32 velodyne boxes. objects: OccludedObject, row i
+    = box i (None without boxes). ground: the scan's PolarGround / PlaneGround (None when the
+    frame has no boxes and ``always_occlude`` was not set).
     """
+
+    records: list[dict]
+    points: np.ndarray
+    boxes: np.ndarray
+    objects: OccludedObject | None
+    ground: Any
+
+
+def inspect_frame(root, frame_id: str, split: str = "training", *,
+                  settings: FrameSettings = DEFAULT_SETTINGS,
+                  always_occlude: bool = False) -> InspectedFrame:
+    """Ground, occlusion and records of one frame, from ``occjax.frame.occlude_frame`` (the
+    training path's ground and occlusion); ``always_occlude`` fits the ground of a frame
+    without boxes too."""
     frame = load_frame(root, frame_id, split)
     objects = frame_objects(frame)
     boxes = np.array([o.box for o in objects], np.float32).reshape(-1, 7)
     records = []
-    out = None
-    if objects:
+    out = ground = None
+    if objects or always_occlude:
         occ = occlude_frame(frame.points, boxes, settings, frame_key(settings.seed, frame_id))
-        out = jax.device_get(occ.objects)
-        gz = np.asarray(ground_height(occ.ground, jnp.asarray(boxes[:, :2])), np.float64)
+        out, ground = jax.device_get((occ.objects, occ.ground))
+    if objects:
+        gz = np.asarray(ground_height(ground, jnp.asarray(boxes[:, :2])), np.float64)
         for i, obj in enumerate(objects):
             n_meas, n_obs, n_self = (
                 int(v[i]) for v in (out.n_measured, out.n_obstacle, out.n_self)
@@ -74,9 +96,42 @@ def frame_records(root, frame_id: str, split: str = "training", *,
                 "box_bottom_z": round(float(boxes[i, 2] - boxes[i, 5] / 2), 4),
                 "distance": round(float(np.hypot(boxes[i, 0], boxes[i, 1])), 3),
             })
-    if keep:
-        return records, (frame.points, boxes, out)
-    return records
+    return InspectedFrame(records, frame.points, boxes, out if objects else None, ground)
+
+
+def frame_records(root, frame_id: str, split: str = "training", *,
+                  settings: FrameSettings = DEFAULT_SETTINGS) -> list[dict]:
+    """Records (dicts with FIELDS and a few more) of one frame's objects, in label order
+    (:func:`inspect_frame`)."""
+    return inspect_frame(root, frame_id, split, settings=settings).records
+
+
+def frame_figure(root, frame_id: str, split: str = "training", *,
+                 settings: FrameSettings = DEFAULT_SETTINGS):
+    """The 3D view of one frame (``occjax.view3d.frame_figure``): its scan, estimated ground,
+    boxes and per object the measured, obstacle- and self-occluded points of
+    :func:`inspect_frame`; on a synthetic frame (a ``training/groundtruth/<id>.npz`` beside it)
+    also the exact terrain and each object's hidden surface points."""
+    from occjax import view3d
+
+    seen = inspect_frame(root, frame_id, split, settings=settings, always_occlude=True)
+    true_height = hidden = None
+    truth_file = groundtruth_path(root, frame_id)
+    kind = "KITTI"
+    if truth_file.is_file():
+        truth = load_groundtruth(root, frame_id)
+        true_height, kind = truth.ground_height, "synthetic"
+        # objects 0..L-1 of the ground truth are the labels, in label-file order
+        hidden = [truth.hidden_points(r["index"]) for r in seen.records]
+
+    def estimated(xy):
+        return np.asarray(ground_height(seen.ground, jnp.asarray(xy, jnp.float32)))
+
+    title = (f"{kind} frame {frame_id} ({split}) - {len(seen.records)} objects, "
+             f"ground '{settings.ground_method}', self_margin {settings.occlusion.self_margin} m")
+    return view3d.frame_figure(seen.points, seen.boxes, seen.objects, estimated, seen.records,
+                               title=title, true_height=true_height, hidden=hidden,
+                               seed=settings.seed)
 
 
 def spearman(x: Sequence[float], y: Sequence[float]) -> float:
@@ -173,14 +228,13 @@ def plot_object(path: Path, points: np.ndarray, box: np.ndarray, obj: OccludedOb
 def iter_records(root, frames: Sequence[str], split: str, plot_dir: Path | None,
                  settings: FrameSettings = DEFAULT_SETTINGS) -> Iterator[dict]:
     for frame_id in frames:
-        records, (points, boxes, out) = frame_records(root, frame_id, split, settings=settings,
-                                                       keep=True)
-        for i, rec in enumerate(records):
+        seen = inspect_frame(root, frame_id, split, settings=settings)
+        for i, rec in enumerate(seen.records):
             if plot_dir is not None:
                 title = (f"{rec['frame']} #{rec['index']} {rec['type']} (KITTI occluded "
                          f"{rec['kitti_occluded']}, {rec['distance']:.1f} m)")
                 plot_object(plot_dir / f"{rec['frame']}_{rec['index']:02d}_{rec['type']}.png",
-                            points, boxes[i], out, i, title)
+                            seen.points, seen.boxes[i], seen.objects, i, title)
             yield rec
 
 
@@ -192,6 +246,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--frames", nargs="*", default=None, help="frame ids (default: all)")
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     parser.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write PNGs here")
+    parser.add_argument("--html", type=Path, default=None, metavar="OUT.html",
+                        help="write the frame's 3D view (one self-contained page; one frame)")
     parser.add_argument("--ground", choices=("gp", "plane"), default="gp")
     parser.add_argument("--self-margin", type=float,
                         default=DEFAULT_SETTINGS.occlusion.self_margin,
@@ -211,10 +267,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: no frames under {Path(args.root) / args.split / 'velodyne'}",
               file=sys.stderr)
         return 1
+    if args.html is not None and len(frames) != 1:
+        print(f"error: --html draws one frame; name it with --frames ID ({len(frames)} given)",
+              file=sys.stderr)
+        return 2
     if args.plot is not None:
         args.plot.mkdir(parents=True, exist_ok=True)
     try:
-        return _print_records(args, frames, settings)
+        code = _print_records(args, frames, settings)
+        if args.html is not None:
+            from occjax.view3d import write_html
+
+            path = write_html(frame_figure(args.root, frames[0], args.split, settings=settings),
+                              args.html)
+            print(f"wrote {path}", file=sys.stderr)
+        return code
     except (KittiFormatError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
