@@ -1,4 +1,4 @@
-"""Shared base of the experiment configs (configs/kitti{7,5}_{occ,raw}.py).
+"""Shared base of the experiment configs (configs/kitti{7,5}_<input>.py).
 
 ``get_base(num_classes, input_mode, arg)`` builds the whole config; the experiment files only
 choose the class count (7 or 5) and ``config.input``, the one field that says what the network
@@ -7,9 +7,10 @@ points, the paper; ``'raw'`` 3D x, y, z of the measured points only, plain Point
 controls ``raw_box``, ``box_fill``, ``occ_self``, ``occ_obstacle``). The sample, the channels and
 the model's global features all follow from it. Presets (``arg``):
 
-* ``''`` (default, what ``make exp`` runs): CPU preset, about 10 min on 2 CPU cores with the
-  synthetic scenes (generation + preprocessing + training + test).
-* ``'small'``: a smaller CPU preset (a couple of minutes; smoke runs).
+* ``''`` (default, what ``make exp`` runs): the CPU preset, 160 synthetic frames, PointNet width
+  0.25, 128 points, 40 epochs (a few minutes on 2 CPU cores, generation and preprocessing
+  included; experiments/README.md has the measured time).
+* ``'small'``: a smaller CPU preset for smoke runs: 40 frames, width 0.125, 64 points, 8 epochs.
 * ``'paper'``: the paper's setting (full PointNet, PointNet's optimiser schedule, all frames).
 
 Every number the experiment uses lives here: the ground and occlusion sections hold every field
@@ -31,7 +32,8 @@ def _fields(cls) -> ml_collections.ConfigDict:
 
 
 def get_base(num_classes: int, input_mode: str, arg: str = "") -> ml_collections.ConfigDict:
-    """The config for ``num_classes`` (7 or 5), ``input_mode`` ('occ' / 'raw'), preset ``arg``."""
+    """The config for ``num_classes`` (7 or 5), ``input_mode`` (one of
+    ``occjax.input_pipeline.INPUT_MODES``) and preset ``arg``."""
     from occjax.ground import GroundConfig
     from occjax.occlusion import OcclusionConfig
     from occjax.synthetic import SceneConfig
@@ -75,8 +77,8 @@ def get_base(num_classes: int, input_mode: str, arg: str = "") -> ml_collections
     # --- occlusion (occjax.occlusion) and sampling ---------------------------------------------
     c.occlusion = _fields(OcclusionConfig)
     # The library defaults are sized on real KITTI frames (no overflow on ../shared); the synthetic
-    # streets are more crowded, and there the defaults dropped ~63k occluded points in 50 frames
-    # (`python -m occjax.bench quality`). These capacities drop ~1.9k; what still overflows is
+    # streets are more crowded, so the experiments bound the capacities higher (fewer dropped
+    # occluded points: `python -m occjax.bench quality` counts them). What still overflows is
     # reported by preprocessing and recorded in results.json (data.occlusion_overflow).
     c.occlusion.max_pool_rays = 131072
     c.occlusion.max_rays_per_object = 32768

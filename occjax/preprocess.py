@@ -38,9 +38,9 @@ from occjax.data.kitti import Frame, frame_paths, load_frame
 from occjax.files import atomic_write_bytes, atomic_write_json
 from occjax.frame import SAMPLE_MODES, FrameSettings, process_frame
 
-CACHE_VERSION = 6  # 4: one sample per input mode, ladder capacities, content fingerprints;
-# 5: ground second pass, per-box object rungs (other slot arrays: other samples);
-# 6: boxes in groups of 16, a ray pool per group (frames of > 16 boxes whose pool overflowed)
+# Part of the cache key: raised whenever the code computes other arrays for some frame under the
+# same settings, so a cache written by other code is never read (it has another key).
+CACHE_VERSION = 6
 PER_OBJECT = (
     "type",
     "occluded",

@@ -18,13 +18,13 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-# XLA:CPU's loop emitters (those before its MLIR fusion emitters) at LLVM -O2 (of 3): on this
-# project's programs about half the compile time on 2 cores and the same results as the default
-# compilation to rounding (a fused value recomputed in a consumer may round differently): bit
-# for bit on the samples of the real frames and the synthetic cache; the train step's rounding
-# differs, so losses move in the last digits (experiments/README.md). Run time: the ground,
-# candidates and samples as fast, the pool and packing ~4-6 ms a synthetic frame slower
-# together. Either option alone gains less; -O1 changed bits. CPU only: elsewhere XLA's defaults.
+# XLA:CPU's loop emitters (those before its MLIR fusion emitters) at LLVM -O2 (of 3): about half
+# the compile time of occjax's programs and the same results as the default compilation up to
+# rounding (a fused value recomputed in a consumer may round differently): the preprocessed
+# samples are bit for bit those of the defaults, the train step's gradients round differently.
+# The ground, candidates and samples run as fast, the ray pool and packing a little slower.
+# Either option alone gains less; -O1 would change the samples' bits. CPU only: elsewhere XLA's
+# defaults.
 CPU_COMPILER_OPTIONS: dict[str, Any] = {
     "xla_cpu_use_fusion_emitters": False,
     "xla_backend_optimization_level": 2,

@@ -42,11 +42,9 @@ Speed (CPU): nothing of size (B, N, k, C) is ever materialised.
 
 Cost: the four ``lax.top_k`` calls (B N rows of N distances each) are the largest part of a step
 on the CPU, about half of a train step and most of an inference at the CPU preset (batch 32,
-128 points, width 0.25), where ``python -m occjax.bench train --model dgcnn --points 128
---width 0.25`` measured about 2x PointNet's time per training sample and 7x per inference
-sample on the shared 2-core CPU (noisy figures). Exact alternatives tried here (a bitonic
-selection network, k rounds of minimum extraction, a radix select on the distance bits) were
-all slower on XLA:CPU.
+128 points, width 0.25); ``python -m occjax.bench train --model dgcnn`` measures the step against
+PointNet's. ``lax.top_k`` is used because the exact alternatives (a bitonic selection network, k
+passes of minimum extraction, a radix select on the distance bits) are slower on XLA:CPU.
 
 Functional use is as for PointNet: ``nnx.split`` / ``nnx.merge(..., copy=True)`` in a jitted
 step, new batch statistics from ``nnx.state(model, nnx.BatchStat)``, ``dropout_key`` passed
