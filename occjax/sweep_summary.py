@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from occjax.data.classes import PAPER_TEST_SHARES
 from occjax.files import atomic_write_bytes, atomic_write_json
 
 if TYPE_CHECKING:
@@ -23,15 +24,6 @@ if TYPE_CHECKING:
 
 # The paper's "Ours" on real KITTI (mean-class, overall accuracy), for reference only.
 PAPER_OURS = {7: (0.784, 0.920), 5: (0.808, 0.962)}
-PAPER_TEST_SHARES = {
-    "Car": 0.626,
-    "Van": 0.108,
-    "Truck": 0.038,
-    "Pedestrian": 0.142,
-    "Cyclist": 0.036,
-    "Tram": 0.026,
-    "Misc": 0.024,
-}
 ROW_NAMES = {"raw": "PointNet (3D)", "occ": "Ours (4D)"}
 # Row order of the ablation tables: the baseline first, the paper's input last; others after.
 INPUT_ORDER = ("raw", "raw_box", "box_fill", "occ_self", "occ_obstacle", "occ")

@@ -43,37 +43,15 @@ from typing import NamedTuple
 
 import numpy as np
 
-from occjax.data.classes import CLASSES_7
+from occjax.data.classes import CLASSES_7, FRUSTUM_SIZE_MEANS, KITTI_SIZE_MEANS
 
 MIN_SHAPE_POINTS = 5
 DISTANCE_BAND = 10.0  # m
 KNN_K = 15
 
-# Published mean box sizes (l, w, h) in m over KITTI's 7481 training frames.
-# "kitti": the per-class averages commonly quoted for KITTI (the same means the simulator's
-#   occjax.synthetic.scene.KITTI_SIZE_STATS uses); "frustum": Frustum PointNets' g_type_mean_size
-#   (Qi et al., CVPR 2018, github.com/charlesq34/frustum-pointnets, models/model_util.py), computed
-#   over KITTI train. The two agree to within 0.1 m (Tram l, Misc l: 0.08 m).
-REFERENCE_SIZE_MEANS = {
-    "kitti": {
-        "Car": (3.88, 1.63, 1.53),
-        "Van": (5.08, 1.90, 2.21),
-        "Truck": (10.11, 2.59, 3.25),
-        "Pedestrian": (0.84, 0.66, 1.76),
-        "Cyclist": (1.76, 0.60, 1.74),
-        "Tram": (16.09, 2.54, 3.53),
-        "Misc": (3.58, 1.51, 1.91),
-    },
-    "frustum": {
-        "Car": (3.883, 1.629, 1.526),
-        "Van": (5.068, 1.901, 2.205),
-        "Truck": (10.136, 2.585, 3.252),
-        "Pedestrian": (0.844, 0.661, 1.763),
-        "Cyclist": (1.763, 0.597, 1.737),
-        "Tram": (16.172, 2.532, 3.531),
-        "Misc": (3.643, 1.543, 1.923),
-    },
-}
+# Published mean box sizes (l, w, h) in m over KITTI's training frames: "kitti", the means the
+# simulator draws around; "frustum", Frustum PointNets' independent computation.
+REFERENCE_SIZE_MEANS = {"kitti": KITTI_SIZE_MEANS, "frustum": FRUSTUM_SIZE_MEANS}
 
 SHAPE_KEYS = ("z10", "z50", "z90", "top30", "z_span", "x_span", "y_span")
 SIZE_KEYS = ("l", "w", "h")

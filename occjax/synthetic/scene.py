@@ -48,7 +48,7 @@ from typing import NamedTuple
 import numpy as np
 
 from occjax.data.boxes import boxes_to_camera, project_velo_to_image
-from occjax.data.classes import CLASSES_7
+from occjax.data.classes import CLASSES_7, KITTI_SIZE_STATS, PAPER_TEST_SHARES
 from occjax.data.kitti import Calib, ObjectLabel
 from occjax.synthetic import raycast as rc
 from occjax.synthetic import shapes as sh
@@ -125,28 +125,8 @@ class SensorConfig:
         return np.sort(np.concatenate([up, low]))
 
 
-# KITTI trainval per-class box statistics (mean, std) of h, w, l in m (means as the KITTI
-# statistics commonly quoted; stds approximate).
-KITTI_SIZE_STATS = (
-    ("Car", (1.53, 0.14), (1.63, 0.10), (3.88, 0.43)),
-    ("Van", (2.21, 0.32), (1.90, 0.14), (5.08, 0.60)),
-    ("Truck", (3.25, 0.45), (2.59, 0.18), (10.11, 3.0)),
-    ("Pedestrian", (1.76, 0.11), (0.66, 0.14), (0.84, 0.23)),
-    ("Cyclist", (1.74, 0.09), (0.60, 0.12), (1.76, 0.18)),
-    ("Tram", (3.53, 0.18), (2.54, 0.19), (16.09, 5.0)),
-    ("Misc", (1.91, 0.86), (1.51, 0.56), (3.58, 2.4)),
-)
-
-# Class shares of the paper's test set.
-PAPER_CLASS_SHARES = (
-    ("Car", 0.626),
-    ("Van", 0.108),
-    ("Truck", 0.038),
-    ("Pedestrian", 0.142),
-    ("Cyclist", 0.036),
-    ("Tram", 0.026),
-    ("Misc", 0.024),
-)
+# Class shares of the paper's test set, as (class, share) pairs.
+PAPER_CLASS_SHARES = tuple(PAPER_TEST_SHARES.items())
 
 # Where each class is placed: (zone, weight). Zones are described in _propose().
 CLASS_ZONES = (

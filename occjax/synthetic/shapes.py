@@ -613,7 +613,7 @@ def cyclist(rng, h, w, l) -> Shape:
 # Misc variants: (probability, l range, w range, h range) in m, drawn uniformly. KITTI's Misc is a
 # grab bag (trailers, caravans, containers, booths, columns, boards, carts); the shares and ranges
 # are set so that the mean box of the *labelled* ones matches KITTI's Misc mean (l 3.58, w 1.51,
-# h 1.91 m; occjax.bench.realism.REFERENCE_SIZE_MEANS): in the scenes small things (carts,
+# h 1.91 m; occjax.data.classes.KITTI_SIZE_MEANS): in the scenes small things (carts,
 # boards, booths) are labelled less often (hidden behind parked cars, small in the image).
 MISC_VARIANTS = {
     "trailer": (0.26, (2.0, 6.5), (1.2, 2.2), (0.6, 2.2)),
