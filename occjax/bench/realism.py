@@ -1,7 +1,14 @@
 """How closely the synthetic scenes match real KITTI, per class.
 
-``python -m occjax.bench realism [--kitti ROOT] [--synthetic DIR | --frames N] [--seed S] [--json]
-[--plot DIR]``
+``python -m occjax.bench realism [--kitti ROOT ...] [--synthetic DIR | --frames N] [--seed S]
+[--json] [--plot DIR] [--no-occlusion]``
+
+Real objects come from every ``--kitti`` root (default: the default KITTI root and, where it is
+there, ``kitti_seq`` beside it: ``../shared/kitti`` and ``../shared/kitti_seq``). Besides the
+descriptors below, the occlusion statistics of :mod:`occjax.bench.occlusion_realism` (measured,
+obstacle- and self-occluded points per class and distance band, and where in the box the
+occluded points lie, through the training pipeline's ``occjax.frame.occlude_frame``) are
+compared, with stated tolerances; ``--no-occlusion`` leaves them out.
 
 Every labelled object (Person_sitting and DontCare left out) of both datasets is described by
 
@@ -44,6 +51,7 @@ from typing import NamedTuple
 import numpy as np
 
 from occjax.data.classes import CLASSES_7, FRUSTUM_SIZE_MEANS, KITTI_SIZE_MEANS
+from occjax.files import atomic_write_json
 
 MIN_SHAPE_POINTS = 5
 DISTANCE_BAND = 10.0  # m
@@ -585,23 +593,37 @@ def default_kitti_root() -> Path | None:
     return shared if (shared / "training" / "velodyne").is_dir() else None
 
 
+def default_real_roots() -> list[Path]:
+    """--kitti default: :func:`default_kitti_root` and ``kitti_seq`` beside it where present."""
+    root = default_kitti_root()
+    if root is None:
+        return []
+    seq = root.parent / "kitti_seq"
+    return [root, seq] if (seq / "training" / "velodyne").is_dir() else [root]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m occjax.bench realism", description=__doc__.split("\n")[0]
     )
-    parser.add_argument("--kitti", default=None, help="real KITTI root (default: see docs)")
+    parser.add_argument("--kitti", action="append", default=None, metavar="ROOT",
+                        help="real KITTI root, repeatable (default: see docs)")
     src = parser.add_mutually_exclusive_group()
     src.add_argument("--synthetic", default=None, help="existing synthetic KITTI root")
     src.add_argument("--frames", type=int, default=160, help="frames to generate (default 160)")
     parser.add_argument("--seed", type=int, default=0, help="dataset seed when generating")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.add_argument("--plot", default=None, metavar="DIR", help="write one PNG per measure")
+    parser.add_argument("--no-occlusion", action="store_true",
+                        help="leave out the occlusion statistics (the slow part: ~0.2 s a frame)")
     args = parser.parse_args(argv)
 
-    kitti = Path(args.kitti) if args.kitti else default_kitti_root()
-    if kitti is None or not (kitti / "training" / "velodyne").is_dir():
-        print(f"real KITTI root not found ({kitti}); pass --kitti ROOT", file=sys.stderr)
-        return 2
+    roots = [Path(k) for k in args.kitti] if args.kitti else default_real_roots()
+    for kitti in roots or [None]:
+        if kitti is None or not (kitti / "training" / "velodyne").is_dir():
+            print(f"error: real KITTI root not found ({kitti}); pass --kitti ROOT",
+                  file=sys.stderr)
+            return 2
     start = time.perf_counter()
     tmp = None
     if args.synthetic is None:
@@ -615,19 +637,38 @@ def main(argv: Sequence[str] | None = None) -> int:
         syn_root = Path(args.synthetic)
     gen_seconds = time.perf_counter() - start
     syn = object_stats(syn_root)
-    real = object_stats(kitti)
+    real = [r._replace(frame_id=f"{root}:{r.frame_id}") for root in roots
+            for r in object_stats(root)]
     rep = compare(syn, real)
     rep["synthetic_root"] = None if tmp else str(syn_root)
-    rep["kitti_root"] = str(kitti)
+    rep["kitti_roots"] = [str(r) for r in roots]
     rep["generate_seconds"] = gen_seconds
+    if not args.no_occlusion:
+        from occjax.bench import occlusion_realism as occ
+
+        start = time.perf_counter()
+        syn_occ = occ.object_occlusion(syn_root)
+        real_occ = [r._replace(frame_id=f"{root}:{r.frame_id}") for root in roots
+                    for r in occ.object_occlusion(root)]
+        rep["occlusion"] = occ.compare_occlusion(syn_occ, real_occ)
+        rep["occlusion_seconds"] = time.perf_counter() - start
     if args.plot:
         rep["plots"] = [str(p) for p in plot_report(syn, real, rep, args.plot)]
+        if "occlusion" in rep:
+            rep["plots"] += [str(p) for p in occ.plot_occlusion(syn_occ, real_occ, args.plot)]
+            objects = {"real": occ.to_json_rows(real_occ), "synthetic": occ.to_json_rows(syn_occ)}
+            path = Path(args.plot) / "occlusion_objects.json"
+            atomic_write_json(path, objects)
+            rep["plots"].append(str(path))
     if tmp is not None:
         tmp.cleanup()
     if args.json:
         print(json.dumps(rep, indent=1))
     else:
         print(format_report(rep))
+        if "occlusion" in rep:
+            print()
+            print(occ.format_occlusion(rep["occlusion"]))
         if args.plot:
             print("plots: " + ", ".join(rep["plots"]))
     return 0
