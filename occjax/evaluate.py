@@ -24,7 +24,9 @@ accuracy and listed as absent. ``--json`` prints one JSON line per object (frame
 truth, kitti_occluded, distance, n_points, n_occluded, in_metrics, predicted, probability,
 probs) and as the LAST line the summary (objects, overall, mean_class, per_class {name: {n,
 acc}}, per_occlusion, per_distance {band: {n, overall, mean_class}}, confusion (rows: true
-class), classes, absent_classes, and counts of what was left out).
+class), classes, absent_classes, ci95 {overall: [lo, hi], mean_class: [lo, hi]: 95 % intervals
+of a bootstrap resampling frames, ``occjax.bootstrap``}, data, predictions, and counts of what
+was left out: the metrics record of ``occjax.metrics.metrics_record``).
 
 ``--plot DIR`` writes ``confusion_matrix.png`` and ``per_class_accuracy.png`` there (as
 ``make exp`` does). ``--write-labels DIR`` writes each frame's label file to ``DIR/<id>.txt``:
@@ -42,7 +44,6 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import math
 import sys
 from collections.abc import Sequence
 from contextlib import closing
@@ -66,9 +67,8 @@ from occjax.datasets import frame_settings
 from occjax.frame import process_frame
 
 # Bumped when the evaluation's results change for the same run and data (the sweep's cache).
-EVAL_VERSION = 1
-# (name, lower bound, upper bound) in m of the distance from the sensor in the ground plane
-DISTANCE_BANDS = (("0-20", 0.0, 20.0), ("20-40", 20.0, 40.0), ("40+", 40.0, math.inf))
+EVAL_VERSION = 2
+DISTANCE_BANDS = metrics.DISTANCE_BANDS
 VEHICLE_TYPES = ("Car", "Van", "Truck")
 # objects classified at a time (a multiple of the batch size), so that a whole dataset's
 # samples are never held at once
@@ -207,7 +207,9 @@ def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | N
                 flush()
                 queued = 0
     flush()
-    summary = summarise(rows, trained.names)
+    summary = summarise(rows, trained.names, data={
+        "source": "kitti", "root": str(root), "split": split,
+        "labels": None if labels_dir is None else str(labels_dir)})
     summary.update(frames=len(ids), root=str(root), split=split,
                    labels=None if labels_dir is None else str(labels_dir),
                    input=str(config.input), model=str(config.model.name),
@@ -216,52 +218,35 @@ def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | N
     return rows, summary
 
 
-def _scores(truth: np.ndarray, pred: np.ndarray, num_classes: int) -> dict[str, Any]:
-    return {"n": int(truth.size), "overall": metrics.overall_accuracy(truth, pred),
-            "mean_class": metrics.mean_class_accuracy(truth, pred, num_classes)}
-
-
-def summarise(rows: Sequence[dict[str, Any]], names: Sequence[str]) -> dict[str, Any]:
-    """The metrics of the rows with ``in_metrics`` (JSON-ready: NaN -> None).
-
-    Keys: objects, overall, mean_class (over the classes present), per_class {name: {n, acc}},
-    per_occlusion {"0".."3": {n, overall, mean_class}}, per_distance {band: {...}}, confusion
-    [true][predicted], classes, absent_classes; predicted (all objects), ignored (types without
-    a class), too_few_points (fewer measured points than data.min_points), overflow {objects,
-    points} (points beyond the occlusion capacities, dropped).
+def summarise(rows: Sequence[dict[str, Any]], names: Sequence[str], data: Any = None
+              ) -> dict[str, Any]:
+    """The metrics record (``occjax.metrics.metrics_record``: overall, mean_class, per_class,
+    per_occlusion, per_distance, confusion, ci95, predictions, ...) of the rows with
+    ``in_metrics``, plus what was left out: predicted (all objects), ignored (types without a
+    class), too_few_points (fewer measured points than data.min_points), overflow {objects,
+    points} (points beyond the occlusion capacities, dropped). JSON-ready (NaN -> None).
     """
     names = list(names)
-    c = len(names)
     used = [r for r in rows if r["in_metrics"]]
-    truth = np.array([names.index(r["truth"]) for r in used], np.int64)
-    pred = np.array([names.index(r["predicted"]) for r in used], np.int64)
-    level = np.array([r["kitti_occluded"] for r in used], np.int64)
-    dist = np.array([r["distance"] for r in used], np.float64)
-    confusion = metrics.confusion_matrix(truth, pred, c)
-    support = confusion.sum(axis=1)
-    acc = metrics.per_class_accuracy(truth, pred, c)
-    summary = {
-        "objects": len(used),
-        "overall": metrics.overall_accuracy(truth, pred),
-        "mean_class": metrics.mean_class_accuracy(truth, pred, c),
-        "per_class": {n: {"n": int(support[i]), "acc": float(acc[i])}
-                      for i, n in enumerate(names)},
-        "per_occlusion": {str(lv): _scores(truth[level == lv], pred[level == lv], c)
-                          for lv in metrics.OCCLUSION_LEVELS},
-        "per_distance": {band: _scores(truth[(dist >= lo) & (dist < hi)],
-                                       pred[(dist >= lo) & (dist < hi)], c)
-                         for band, lo, hi in DISTANCE_BANDS},
-        "confusion": confusion.tolist(),
-        "classes": names,
-        "absent_classes": [n for i, n in enumerate(names) if support[i] == 0],
+    summary = metrics.metrics_record(
+        np.array([names.index(r["truth"]) for r in used], np.int64),
+        np.array([names.index(r["predicted"]) for r in used], np.int64),
+        names,
+        np.array([r["frame"] for r in used], dtype=str),
+        np.array([r["index"] for r in used], np.int64),
+        occluded=np.array([r["kitti_occluded"] for r in used], np.int64),
+        distance=np.array([r["distance"] for r in used], np.float64),
+        data=data,
+    )
+    summary.update({
         "predicted": len(rows),
         "ignored": sum(r["truth"] is None for r in rows),
         "too_few_points": sum(r["truth"] is not None and not r["in_metrics"] for r in rows),
         # points (measured or occluded) beyond the run's occlusion capacities, dropped
         "overflow": {"objects": sum(r.get("n_overflow", 0) > 0 for r in rows),
                      "points": sum(r.get("n_overflow", 0) for r in rows)},
-    }
-    return metrics.nan_to_none(summary)
+    })
+    return summary
 
 
 # ------------------------------------------------------------------------------ label files
@@ -322,6 +307,11 @@ def write_predicted_labels(out_dir, root, split: str, frame_ids: Sequence[str],
 # ----------------------------------------------------------------------------------- output
 
 
+def _interval(summary: dict[str, Any], key: str) -> str:
+    lo, hi = (summary.get("ci95") or {}).get(key) or (None, None)
+    return "" if lo is None else f"  (95 % CI {lo:.3f}-{hi:.3f}, frames resampled)"
+
+
 def format_summary(summary: dict[str, Any], workdir="") -> str:
     """The summary as text tables."""
     f = metrics.fmt
@@ -338,8 +328,8 @@ def format_summary(summary: dict[str, Any], workdir="") -> str:
         *([f"warning: {summary['overflow']['points']} points beyond the run's occlusion "
              f"capacities dropped in {summary['overflow']['objects']} objects (raise "
              "config.occlusion.max_*)"] if summary.get("overflow", {}).get("points") else []),
-        f"overall accuracy     {f(summary['overall'])}",
-        f"mean class accuracy  {f(summary['mean_class'])}"
+        f"overall accuracy     {f(summary['overall'])}{_interval(summary, 'overall')}",
+        f"mean class accuracy  {f(summary['mean_class'])}{_interval(summary, 'mean_class')}"
         + (f"  (absent classes left out: {', '.join(summary['absent_classes'])})"
            if summary["absent_classes"] else ""),
         "",

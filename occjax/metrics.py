@@ -1,5 +1,7 @@
 """Classification metrics (pure NumPy): overall, mean-class, per-class accuracy, confusion matrix,
-and accuracy per KITTI occlusion level.
+and the one metrics record (:func:`metrics_record`) that training, evaluation and the sweep write
+and read: those figures per class, per KITTI occlusion level and distance band, with
+frame-bootstrap 95 % intervals (``occjax.bootstrap``) and the predictions themselves.
 
 Conventions:
   * ``labels`` and ``preds`` are (N,) integer class indices in ``[0, num_classes)``.
@@ -69,25 +71,6 @@ def mean_class_accuracy(labels: np.ndarray, preds: np.ndarray, num_classes: int)
     return float(acc[present].mean()) if present.any() else float("nan")
 
 
-def accuracy_by_occlusion(
-    labels: np.ndarray, preds: np.ndarray, occluded: np.ndarray, num_classes: int
-) -> dict[int, dict[str, float]]:
-    """Per KITTI occlusion level 0..3: count, overall and mean-class accuracy of those objects."""
-    labels, preds = _check(labels, preds, num_classes)
-    occluded = np.asarray(occluded)
-    if occluded.shape != labels.shape:
-        raise ValueError(f"occluded {occluded.shape} must match labels {labels.shape}")
-    out = {}
-    for level in OCCLUSION_LEVELS:
-        sel = occluded == level
-        out[level] = {
-            "count": int(sel.sum()),
-            "overall_accuracy": overall_accuracy(labels[sel], preds[sel]),
-            "mean_class_accuracy": mean_class_accuracy(labels[sel], preds[sel], num_classes),
-        }
-    return out
-
-
 def nan_to_none(x: Any) -> Any:
     """JSON-safe copy of nested dicts / lists / floats: NaN -> None (JSON has no NaN)."""
     if isinstance(x, dict):
@@ -101,39 +84,110 @@ def nan_to_none(x: Any) -> Any:
     return x
 
 
-def classification_report(
-    labels: np.ndarray,
-    preds: np.ndarray,
-    num_classes: int,
-    class_names: Sequence[str],
-    occluded: np.ndarray | None = None,
-) -> dict[str, Any]:
-    """Every metric above in one JSON-ready dict (NaN -> None).
+# (name, lower bound, upper bound) in m of the distance from the sensor in the ground plane
+DISTANCE_BANDS = (("0-20", 0.0, 20.0), ("20-40", 20.0, 40.0), ("40+", 40.0, float("inf")))
+# Keys every metrics record has (``read_record`` checks them).
+RECORD_KEYS = ("objects", "overall", "mean_class", "per_class", "confusion", "classes",
+               "absent_classes", "per_occlusion", "ci95", "data", "predictions")
 
-    Keys: count, overall_accuracy, mean_class_accuracy, per_class_accuracy {name: acc},
-    class_counts {name: n}, class_shares {name: fraction}, confusion (C x C lists),
-    and by_occlusion {"0".."3": {...}} when ``occluded`` is given.
+
+def _scores(truth: np.ndarray, pred: np.ndarray, num_classes: int) -> dict[str, Any]:
+    return {"n": int(truth.size), "overall": overall_accuracy(truth, pred),
+            "mean_class": mean_class_accuracy(truth, pred, num_classes)}
+
+
+def metrics_record(labels: np.ndarray, preds: np.ndarray, class_names: Sequence[str],
+                   frames: Sequence, index: Sequence[int] | None = None, *,
+                   occluded: np.ndarray | None = None, distance: np.ndarray | None = None,
+                   data: Any = None, ci: bool = True,
+                   resamples: int | None = None, seed: int | None = None) -> dict[str, Any]:
+    """The one metrics record of a classified set (what train's results.json ``test``,
+    ``evaluate --json``'s summary and the sweep's summary hold); JSON-ready (NaN -> None).
+
+    Args:
+      labels, preds: (N,) int class indices; class_names: the C names.
+      frames: (N,) frame id of each object (the bootstrap resamples frames); index: (N,) the
+        object's index in its frame (with the frame, it names the object for paired
+        comparisons; default 0..N-1).
+      occluded: (N,) KITTI occlusion level 0..3; distance: (N,) m from the sensor in the ground
+        plane (per_distance bands of DISTANCE_BANDS).
+      data: what the objects are (e.g. {"source": "kitti", "root": ...}), recorded as given.
+      ci: the frame-bootstrap 95 % intervals (``occjax.bootstrap``); off: ``ci95`` None.
+    Keys: objects, overall, mean_class (over the classes present), per_class {name: {n, acc}},
+    confusion [true][predicted], classes, absent_classes, per_occlusion {"0".."3": {n, overall,
+    mean_class}} ({} without ``occluded``), per_distance {band: {...}} (with ``distance``),
+    ci95 {overall: [lo, hi], mean_class: [lo, hi], resamples, seed, frames, unit}, data, and
+    predictions {frame, index, truth, predicted} (lists, class indices).
     """
-    if len(class_names) != num_classes:
-        raise ValueError(f"{len(class_names)} class names for {num_classes} classes")
-    cm = confusion_matrix(labels, preds, num_classes)
-    counts = cm.sum(axis=1)
-    n = int(counts.sum())
-    report: dict[str, Any] = {
-        "count": n,
-        "overall_accuracy": overall_accuracy(labels, preds),
-        "mean_class_accuracy": mean_class_accuracy(labels, preds, num_classes),
-        "per_class_accuracy": dict(
-            zip(class_names, per_class_accuracy(labels, preds, num_classes).tolist(), strict=True)
-        ),
-        "class_counts": dict(zip(class_names, counts.tolist(), strict=True)),
-        "class_shares": dict(zip(class_names, (counts / max(n, 1)).tolist(), strict=True)),
+    from occjax import bootstrap
+
+    names = list(class_names)
+    c = len(names)
+    labels, preds = _check(labels, preds, c)
+    frames = np.asarray(frames).astype(str).reshape(-1)
+    if frames.shape != labels.shape:
+        raise ValueError(f"frames {frames.shape} must match labels {labels.shape}")
+    index = np.arange(labels.size) if index is None else np.asarray(index, np.int64)
+    cm = confusion_matrix(labels, preds, c)
+    support = cm.sum(axis=1)
+    acc = per_class_accuracy(labels, preds, c)
+    record: dict[str, Any] = {
+        "objects": int(labels.size),
+        "overall": overall_accuracy(labels, preds),
+        "mean_class": mean_class_accuracy(labels, preds, c),
+        "per_class": {n: {"n": int(support[i]), "acc": float(acc[i])}
+                      for i, n in enumerate(names)},
         "confusion": cm.tolist(),
+        "classes": names,
+        "absent_classes": [n for i, n in enumerate(names) if support[i] == 0],
+        "per_occlusion": {},
+        "ci95": None,
+        "data": data,
+        "predictions": {"frame": frames.tolist(), "index": index.tolist(),
+                        "truth": labels.tolist(), "predicted": preds.tolist()},
     }
     if occluded is not None:
-        by_level = accuracy_by_occlusion(labels, preds, occluded, num_classes)
-        report["by_occlusion"] = {str(k): v for k, v in by_level.items()}
-    return nan_to_none(report)
+        level = np.asarray(occluded)
+        if level.shape != labels.shape:
+            raise ValueError(f"occluded {level.shape} must match labels {labels.shape}")
+        record["per_occlusion"] = {str(lv): _scores(labels[level == lv], preds[level == lv], c)
+                                   for lv in OCCLUSION_LEVELS}
+    if distance is not None:
+        dist = np.asarray(distance, np.float64)
+        record["per_distance"] = {band: _scores(labels[(dist >= lo) & (dist < hi)],
+                                                preds[(dist >= lo) & (dist < hi)], c)
+                                  for band, lo, hi in DISTANCE_BANDS}
+    if ci:
+        kw = {k: v for k, v in (("resamples", resamples), ("seed", seed)) if v is not None}
+        record["ci95"] = bootstrap.accuracy_ci95((labels == preds).astype(np.float64), labels,
+                                                 frames, c, **kw)
+    return nan_to_none(record)
+
+
+def read_record(record: dict[str, Any], where: str = "metrics record") -> dict[str, Any]:
+    """The record itself after checking it has every key of RECORD_KEYS (ValueError naming
+    ``where`` and the missing keys, e.g. a results.json written by an older occjax)."""
+    if not isinstance(record, dict):
+        raise ValueError(f"{where}: not a metrics record (a JSON object expected)")
+    missing = [k for k in RECORD_KEYS if k not in record]
+    if missing:
+        raise ValueError(f"{where}: not a metrics record of this occjax, missing "
+                         f"{', '.join(missing)} (train or evaluate the run again)")
+    return record
+
+
+def record_objects(record: dict[str, Any]) -> dict[tuple[str, int], tuple[int, int]]:
+    """{(frame, index): (truth, predicted)} of a record's predictions."""
+    p = read_record(record)["predictions"]
+    return {(f, int(i)): (int(t), int(q))
+            for f, i, t, q in zip(p["frame"], p["index"], p["truth"], p["predicted"],
+                                  strict=True)}
+
+
+def majority_share(record: dict[str, Any]) -> float | None:
+    """Share of the most frequent true class among a record's objects (None when empty)."""
+    n = [v["n"] for v in record["per_class"].values()]
+    return max(n) / sum(n) if sum(n) else None
 
 
 # ------------------------------------------------------------------------------------ tables
@@ -154,29 +208,65 @@ def fmt(x: float | None) -> str:
 
 
 def summary_table(results: dict, workdir) -> str:
-    """Human-readable summary of a run's results.json."""
-    test = results["test"]
+    """Human-readable summary of a run's results.json (its ``test`` a metrics record)."""
+    test = read_record(results["test"], f"{workdir}/results.json test")
     names = results["class_names"]
+    ci = test.get("ci95") or {}
+
+    def interval(key):
+        lo, hi = ci.get(key) or (None, None)
+        return "" if lo is None else f"  (95 % CI {lo:.3f}-{hi:.3f}, frames resampled)"
+
+    n_all = max(test["objects"], 1)
     rows = [
         f"\n== {results['config']} on {results['data']['source']} data ({results['data']['root']})",
         "objects: " + ", ".join(f"{k} {v}" for k, v in results["num_objects"].items()),
         f"best epoch {results['best_epoch']} (val mean-class acc "
         f"{fmt(results['best_val_mean_class_accuracy'])})",
-        f"test overall accuracy     {fmt(test['overall_accuracy'])}",
-        f"test mean class accuracy  {fmt(test['mean_class_accuracy'])}",
+        f"test overall accuracy     {fmt(test['overall'])}{interval('overall')}",
+        f"test mean class accuracy  {fmt(test['mean_class'])}{interval('mean_class')}",
         f"majority-class share      {fmt(results['majority_class_share'])}",
         "",
         f"{'class':12s} {'count':>6s} {'share':>6s} {'acc':>6s}",
     ]
     for n in names:
-        rows.append(f"{n:12s} {test['class_counts'][n]:6d} {test['class_shares'][n]:6.3f} "
-                    f"{fmt(test['per_class_accuracy'][n]):>6s}")
+        v = test["per_class"][n]
+        rows.append(f"{n:12s} {v['n']:6d} {v['n'] / n_all:6.3f} {fmt(v['acc']):>6s}")
     rows.append("")
     rows.append(f"{'occlusion':12s} {'count':>6s} {'acc':>6s} {'mean-cls':>8s}")
-    for level, v in test.get("by_occlusion", {}).items():
-        rows.append(f"{level:12s} {v['count']:6d} {fmt(v['overall_accuracy']):>6s} "
-                    f"{fmt(v['mean_class_accuracy']):>8s}")
+    for level, v in test.get("per_occlusion", {}).items():
+        rows.append(f"{level:12s} {v['n']:6d} {fmt(v['overall']):>6s} "
+                    f"{fmt(v['mean_class']):>8s}")
     rows.append("")
     rows.append(f"outputs in {workdir}/: config.json metrics.jsonl results.json "
                 "confusion_matrix.png per_class_accuracy.png checkpoints/")
     return "\n".join(rows)
+
+
+def seed_mean_correct(records: Sequence[dict[str, Any]], keys: Sequence | None = None
+                      ) -> tuple[list[tuple[str, int]], np.ndarray, np.ndarray, np.ndarray]:
+    """The objects that every record holds, with the share of records that got each right.
+
+    ``records``: metrics records of the same test objects (e.g. one per seed). ``keys``: the
+    (frame, index) objects to use (default: those of every record, in sorted order); ValueError
+    when a record lacks one or two records disagree on an object's true class.
+    Returns (keys, (N,) frame ids, (N,) true class, (N,) float share correct in [0, 1]).
+    """
+    objects = [record_objects(r) for r in records]
+    if not objects:
+        raise ValueError("no metrics record given")
+    if keys is None:
+        keys = sorted(set.intersection(*(set(o) for o in objects)))
+    keys = list(keys)
+    truth = np.array([objects[0][k][0] for k in keys], np.int64)
+    correct = np.zeros(len(keys))
+    for o in objects:
+        missing = [k for k in keys if k not in o]
+        if missing:
+            raise ValueError(f"object {missing[0]} is not in every metrics record")
+        t = np.array([o[k][0] for k in keys], np.int64)
+        if not np.array_equal(t, truth):
+            raise ValueError("the metrics records disagree on the true class of their objects")
+        correct += np.array([o[k][1] for k in keys], np.int64) == truth
+    frames = np.array([k[0] for k in keys], dtype=str)
+    return keys, frames, truth, correct / len(objects)

@@ -42,9 +42,6 @@ sim-to-real table per class count (overall and mean-class accuracy on ROOT, pair
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import hashlib
-import json
 import os
 import subprocess
 import sys
@@ -53,6 +50,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from occjax.files import atomic_write_json
+from occjax.sweep_runs import Run, eval_name, eval_path, load_eval  # noqa: F401 (re-exported)
+from occjax.sweep_runs import run_fingerprint as _run_fingerprint
 from occjax.sweep_summary import fmt_accuracy, summarise
 
 DEFAULT_CONFIGS = ("kitti7_raw", "kitti7_occ", "kitti5_raw", "kitti5_occ")
@@ -63,23 +62,6 @@ DEFAULT_MODELS = ("pointnet",)
 DEFAULT_CLASSES = (7, 5)
 # config.data fields applied after the preprocessing cache (they do not change what is prepared)
 _AFTER_CACHE = ("num_classes", "person_sitting", "min_points", "frame", "compile_cache")
-
-
-@dataclasses.dataclass(frozen=True)
-class Run:
-    config: str  # e.g. "kitti7_occ"
-    seed: int
-    workdir: Path
-    model: str | None = None  # --set model.name=<model>; None: the config's own (PointNet)
-
-    @property
-    def finished(self) -> bool:
-        return (self.workdir / "results.json").is_file()
-
-    @property
-    def label(self) -> str:
-        """The run's group (seeds apart): ``<config>`` or ``<model>/<config>``."""
-        return self.config if self.model is None else f"{self.model}/{self.config}"
 
 
 def plan_runs(root: Path, configs: Sequence[str], seeds: Sequence[int],
@@ -203,41 +185,6 @@ def execute(runs: Sequence[Run], preset: str, overrides: Sequence[str], jobs: in
 
 
 # ----------------------------------------------------------------------- real-KITTI evaluation
-
-
-def eval_name(root) -> str:
-    """``<folder name>-<8 hex digits of its resolved path>``: names a run's evaluation file."""
-    path = Path(root).resolve()
-    slug = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in path.name) or "root"
-    return f"{slug}-{hashlib.sha256(str(path).encode()).hexdigest()[:8]}"
-
-
-def eval_path(run: Run, root) -> Path:
-    """``<run workdir>/eval_<name>.json``: the cached evaluation of a run on ``root``."""
-    return run.workdir / f"eval_{eval_name(root)}.json"
-
-
-def _run_fingerprint(run: Run) -> str:
-    return hashlib.sha256((run.workdir / "results.json").read_bytes()).hexdigest()[:16]
-
-
-def load_eval(run: Run, root, data_fingerprint: str | None = None) -> dict | None:
-    """The cached evaluation summary of a finished run on ``root``; None when there is none or
-    it is stale: another evaluation version, a run trained again (its results.json changed) or,
-    given ``data_fingerprint``, a folder that changed."""
-    from occjax.evaluate import EVAL_VERSION
-
-    path = eval_path(run, root)
-    if not (run.finished and path.is_file()):
-        return None
-    try:
-        record = json.loads(path.read_text())
-        fresh = (record["version"] == EVAL_VERSION
-                 and record["run_fingerprint"] == _run_fingerprint(run)
-                 and data_fingerprint in (None, record["data_fingerprint"]))
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-    return record["summary"] if fresh else None
 
 
 def evaluate_runs(runs: Sequence[Run], root, batch_size: int = 128) -> list[Run]:

@@ -1,9 +1,15 @@
 """The sweep's summary: the paper's tables, the ablation and sim-to-real tables, and figures,
 from the finished runs of ``occjax.sweep`` (``summary.md``, ``summary.json``, PNGs).
 
-Every figure is over the seeds of a group (mean and sample standard deviation); differences to
-``raw`` are paired by seed. Runs without a ``results.json`` are left out (a summary of a
-partly finished sweep says how many seeds each row has).
+Every run's test figures are a metrics record (``occjax.metrics.metrics_record``: its
+results.json ``test``, or its cached evaluation on a real folder), aggregated the same way for
+both: over the seeds of a group, mean and sample standard deviation (training noise) and a 95 %
+interval of a bootstrap resampling the test frames (``occjax.bootstrap``) of the seed-mean
+accuracy (test-set noise). Differences between two groups (to ``raw`` of the same model, and
+every pair of inputs of a model) are paired: by seed for the spread, by object for the
+interval; "A beats B" is written only where that paired interval excludes 0. Runs without a
+``results.json`` are left out (a summary of a partly finished sweep says how many seeds each
+row has).
 """
 
 from __future__ import annotations
@@ -11,15 +17,12 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from occjax import bootstrap, metrics
 from occjax.files import atomic_write_bytes, atomic_write_json
-
-if TYPE_CHECKING:
-    from occjax.sweep import Run
-
+from occjax.sweep_runs import Run, load_eval
 
 # The paper's "Ours" on real KITTI (mean-class, overall accuracy), for reference only.
 PAPER_OURS = {7: (0.784, 0.920), 5: (0.808, 0.962)}
@@ -59,9 +62,63 @@ def _load_results(runs: Sequence[Run]) -> dict[str, list[tuple[int, dict]]]:
     out: dict[str, list[tuple[int, dict]]] = {}
     for run in runs:
         if run.finished:
-            out.setdefault(run.label, []).append(
-                (run.seed, json.loads((run.workdir / "results.json").read_text()))
-            )
+            path = run.workdir / "results.json"
+            results = json.loads(path.read_text())
+            metrics.read_record(results.get("test"), f"{path} test")
+            out.setdefault(run.label, []).append((run.seed, results))
+    return out
+
+
+def aggregate(records: dict[int, dict]) -> dict:
+    """The figures of one group from its metrics records by seed: overall, mean_class,
+    per_class {name: {n, acc}}, per_occlusion {level: {n, overall, mean_class}} as seed
+    statistics (mean, std, n, values), confusion summed over seeds, objects, and ci95: the
+    frame-bootstrap interval of the seed-mean accuracy on the objects all seeds have."""
+    seeds = sorted(records)
+    recs = [records[s] for s in seeds]
+    first = recs[0]
+    _, frames, truth, correct = metrics.seed_mean_correct(recs)
+    ci = bootstrap.accuracy_ci95(correct, truth, frames, len(first["classes"]))
+    return {
+        "seeds": seeds,
+        "objects": first["objects"],
+        "overall": _stats([r["overall"] for r in recs]),
+        "mean_class": _stats([r["mean_class"] for r in recs]),
+        "ci95": ci,
+        "per_class": {n: {"n": first["per_class"][n]["n"],
+                          "acc": _stats([r["per_class"][n]["acc"] for r in recs])}
+                      for n in first["classes"]},
+        "per_occlusion": {lv: {"n": v["n"],
+                               "overall": _stats([r["per_occlusion"][lv]["overall"] for r in recs]),
+                               "mean_class": _stats([r["per_occlusion"][lv]["mean_class"]
+                                                     for r in recs])}
+                          for lv, v in first["per_occlusion"].items()},
+        "confusion": np.sum([np.array(r["confusion"]) for r in recs], axis=0).tolist(),
+        "absent_classes": first["absent_classes"],
+    }
+
+
+def compare(a: dict[int, dict], b: dict[int, dict]) -> dict:
+    """Group B minus group A (metrics records by seed): the seed-paired differences (mean, std)
+    of overall and mean_class and per KITTI occlusion level, and ``paired``: the frame-bootstrap
+    interval of the difference of the seed-mean accuracies on the objects both have
+    (``bootstrap.paired_difference_ci95``), with ``excludes_zero``."""
+    paired = sorted(set(a) & set(b))
+    out: dict = {"paired_seeds": paired}
+    for key in ("overall", "mean_class"):
+        out[key] = _stats([_sub(b[s][key], a[s][key]) for s in paired])
+    levels = sorted({lv for s in paired for lv in b[s]["per_occlusion"]})
+    out["per_occlusion_overall"] = {
+        lv: _stats([_sub(b[s]["per_occlusion"][lv]["overall"], a[s]["per_occlusion"][lv]["overall"])
+                    for s in paired if lv in a[s]["per_occlusion"]])
+        for lv in levels}
+    ra, rb = [a[s] for s in sorted(a)], [b[s] for s in sorted(b)]
+    keys = sorted(set.intersection(*(set(metrics.record_objects(r)) for r in (*ra, *rb))))
+    _, frames, truth, ca = metrics.seed_mean_correct(ra, keys)
+    _, _, _, cb = metrics.seed_mean_correct(rb, keys)
+    out["paired"] = bootstrap.paired_difference_ci95(ca, cb, truth, frames,
+                                                     len(ra[0]["classes"]))
+    out["paired"]["objects"] = len(keys)
     return out
 
 
@@ -99,56 +156,36 @@ def _ordered(cfgs: dict, n_cls: int) -> list[str]:
 def summarise(root: Path, runs: Sequence[Run], eval_root=None) -> dict:
     """Writes summary.json, summary.md and the figures under ``root``; returns the summary.
 
-    With ``eval_root``, the runs' cached evaluations on it (:func:`load_eval`) make the
+    With ``eval_root``, the runs' cached evaluations on it (``sweep_runs.load_eval``) make the
     sim-to-real tables. The ablation tables come with the axes (runs with a ``model``).
     """
     from occjax import plots
 
     results = _load_results(runs)
+    tests = {label: {s: r["test"] for s, r in items} for label, items in results.items()}
     summary: dict = {"sweep": str(root), "configs": {}, "comparisons": {}}
     for label, items in results.items():
-        tests = [r["test"] for _, r in items]
-        names = items[0][1]["class_names"]
-        levels = sorted({lv for t in tests for lv in t.get("by_occlusion", {})})
+        first = items[0][1]
         summary["configs"][label] = {
-            **_describe(label, items[0][1]),
-            "seeds": [s for s, _ in items],
-            "class_names": names,
-            "data": items[0][1]["data"],
-            "num_objects": items[0][1]["num_objects"],
-            "majority_class_share": items[0][1]["majority_class_share"],
-            "mean_class_accuracy": _stats([t["mean_class_accuracy"] for t in tests]),
-            "overall_accuracy": _stats([t["overall_accuracy"] for t in tests]),
-            "per_class_accuracy": {
-                n: _stats([t["per_class_accuracy"][n] for t in tests]) for n in names
-            },
-            "class_shares": tests[0]["class_shares"],
-            "class_counts": tests[0]["class_counts"],
-            "confusion": np.sum([np.array(t["confusion"]) for t in tests], axis=0).tolist(),
-            "by_occlusion": {
-                str(lv): {
-                    "count": tests[0]["by_occlusion"][lv]["count"],
-                    "overall_accuracy": _stats(
-                        [t["by_occlusion"][lv]["overall_accuracy"] for t in tests]
-                    ),
-                    "mean_class_accuracy": _stats(
-                        [t["by_occlusion"][lv]["mean_class_accuracy"] for t in tests]
-                    ),
-                }
-                for lv in levels
-            },
+            **_describe(label, first),
+            "class_names": first["class_names"],
+            "data": first["data"],
+            "num_objects": first["num_objects"],
+            "majority_class_share": first["majority_class_share"],
+            **aggregate(tests[label]),
         }
     cfgs = summary["configs"]
     for label, c in cfgs.items():
         raw = _find(cfgs, c["num_classes"], "raw", c["model"])
-        c["vs_raw"] = (_compare(results[raw], results[label])
+        c["vs_raw"] = (compare(tests[raw], tests[label])
                        if raw is not None and raw != label else None)
     for n_cls in (7, 5):
         raw, occ = _find(cfgs, n_cls, "raw"), _find(cfgs, n_cls, "occ")
         if raw and occ:
-            summary["comparisons"][str(n_cls)] = _compare(results[raw], results[occ])
+            summary["comparisons"][str(n_cls)] = compare(tests[raw], tests[occ])
     if any(run.model is not None for run in runs):
         summary["ablation"] = {str(n): _ordered(cfgs, n) for n in (7, 5) if _ordered(cfgs, n)}
+        summary["pairs"] = _pairs(cfgs, tests)
     if eval_root is not None:
         summary["kitti_eval"] = _kitti_eval(runs, eval_root, cfgs)
 
@@ -163,7 +200,7 @@ def summarise(root: Path, runs: Sequence[Run], eval_root=None) -> dict:
         names = cfgs[next(iter(have.values()))]["class_names"]
         plots.plot_per_class_accuracy(
             {
-                ROW_NAMES[k]: {n: s["mean"] for n, s in cfgs[c]["per_class_accuracy"].items()}
+                ROW_NAMES[k]: {n: s["acc"]["mean"] for n, s in cfgs[c]["per_class"].items()}
                 for k, c in have.items()
             },
             names,
@@ -179,81 +216,103 @@ def summarise(root: Path, runs: Sequence[Run], eval_root=None) -> dict:
     return summary
 
 
-def _kitti_eval(runs: Sequence[Run], eval_root, cfgs: dict) -> dict:
-    """Per group: the evaluations on ``eval_root`` over seeds, and paired differences to raw."""
-    from occjax import sweep  # the cached evaluations (sweep imports this module)
+def _pairs(cfgs: dict, records: dict[str, dict[int, dict]]) -> dict:
+    """Every pair of inputs of one model and class count: ``"<b> - <a>"`` -> :func:`compare`
+    (b later in the ablation order)."""
+    out: dict = {}
+    for n_cls in (7, 5):
+        labels = [k for k in _ordered(cfgs, n_cls) if k in records]
+        for i, a in enumerate(labels):
+            for b in labels[i + 1:]:
+                if cfgs[a]["model"] == cfgs[b]["model"]:
+                    out[f"{b} - {a}"] = {"a": a, "b": b, **compare(records[a], records[b])}
+    return out
 
+
+def _kitti_eval(runs: Sequence[Run], eval_root, cfgs: dict) -> dict:
+    """Per group: the evaluations on ``eval_root`` over seeds (:func:`aggregate`), paired
+    differences to raw and between every pair of inputs of a model (:func:`compare`)."""
     by_label: dict[str, dict[int, dict]] = {}
     missing = []
     for run in runs:
         if not run.finished:
             continue
-        ev = sweep.load_eval(run, eval_root)
+        ev = load_eval(run, eval_root)
         if ev is None:
             missing.append(f"{run.label} seed {run.seed}")
         else:
-            by_label.setdefault(run.label, {})[run.seed] = ev
+            by_label.setdefault(run.label, {})[run.seed] = metrics.read_record(
+                ev, f"{run.workdir} evaluation on {eval_root}")
     out: dict = {"root": str(eval_root), "configs": {}, "missing": missing}
     for label, evs in by_label.items():
         first = evs[min(evs)]
-        seeds = sorted(evs)
         out["configs"][label] = {
-            "seeds": seeds,
-            **{k: first.get(k) for k in ("objects", "frames", "predicted", "ignored",
-                                         "too_few_points", "absent_classes", "min_points")},
-            "overall": _stats([evs[s]["overall"] for s in seeds]),
-            "mean_class": _stats([evs[s]["mean_class"] for s in seeds]),
-            # in class order (the cached JSON has its keys sorted)
-            "per_class": {n: {"n": first["per_class"][n]["n"],
-                              "acc": _stats([evs[s]["per_class"][n]["acc"] for s in seeds])}
-                          for n in first["classes"]},
-            "per_occlusion": {lv: {"n": v["n"],
-                                   "overall": _stats([evs[s]["per_occlusion"][lv]["overall"]
-                                                      for s in seeds])}
-                              for lv, v in first["per_occlusion"].items()},
+            **{k: first.get(k) for k in ("frames", "predicted", "ignored", "too_few_points",
+                                         "min_points")},
+            **aggregate(evs),
         }
     for label, e in out["configs"].items():
         c = cfgs.get(label)
         raw = _find(cfgs, c["num_classes"], "raw", c["model"]) if c else None
-        if raw is None or raw == label or raw not in by_label:
-            e["vs_raw"] = None
-            continue
-        a, b = by_label[raw], by_label[label]
-        paired = sorted(set(a) & set(b))
-        e["vs_raw"] = {"paired_seeds": paired, **{
-            key: _stats([_sub(b[s][key], a[s][key]) for s in paired])
-            for key in ("overall", "mean_class")}}
-    return out
-
-
-def _compare(raw_items: list[tuple[int, dict]], occ_items: list[tuple[int, dict]]) -> dict:
-    """The second group minus the first (e.g. Ours (4D) minus PointNet (3D)), paired by seed
-    where both ran."""
-    raw, occ = dict(raw_items), dict(occ_items)
-    paired = sorted(set(raw) & set(occ))
-    out = {"paired_seeds": paired}
-    for key in ("mean_class_accuracy", "overall_accuracy"):
-        out[key] = _stats([_sub(occ[s]["test"][key], raw[s]["test"][key]) for s in paired])
-    levels = sorted({lv for s in paired for lv in occ[s]["test"].get("by_occlusion", {})})
-    out["by_occlusion_overall_accuracy"] = {
-        lv: _stats(
-            [
-                _sub(
-                    occ[s]["test"]["by_occlusion"][lv]["overall_accuracy"],
-                    raw[s]["test"]["by_occlusion"][lv]["overall_accuracy"],
-                )
-                for s in paired
-                if lv in raw[s]["test"].get("by_occlusion", {})
-                and lv in occ[s]["test"].get("by_occlusion", {})
-            ]
-        )
-        for lv in levels
-    }
+        e["vs_raw"] = (compare(by_label[raw], by_label[label])
+                       if raw is not None and raw != label and raw in by_label else None)
+    out["pairs"] = _pairs({k: v for k, v in cfgs.items() if k in by_label}, by_label)
     return out
 
 
 def _sub(a, b):
     return None if a is None or b is None else a - b
+
+
+def _ci(interval) -> str:
+    lo, hi = interval or (None, None)
+    return "" if lo is None else f" [{lo:.3f}, {hi:.3f}]"
+
+
+def _fmt_ci(stat: dict, ci: dict | None, key: str) -> str:
+    """``mean ± std [lo, hi]``: seed spread and the frame-bootstrap interval."""
+    return _fmt(stat) + _ci((ci or {}).get(key))
+
+
+def _signed_ci(comp: dict | None, key: str) -> str:
+    """A paired difference: ``+mean ± std [lo, hi]`` (interval of the seed-mean difference)."""
+    if not comp:
+        return ""
+    lo, hi = comp["paired"][key]["ci95"]
+    interval = "" if lo is None else f" [{lo:+.3f}, {hi:+.3f}]"
+    return _signed(comp[key]) + interval
+
+
+def _verdicts(comp: dict | None, name_a: str, name_b: str) -> str:
+    """"B beats A" per statistic whose paired interval excludes 0, else "-"."""
+    if not comp:
+        return ""
+    said = [f"{bootstrap.verdict(name_a, name_b, comp['paired'], key)} ({short})"
+            for key, short in (("mean_class", "mean-class"), ("overall", "overall"))
+            if comp["paired"][key]["excludes_zero"]]
+    return "; ".join(said) or "no difference shown"
+
+
+def _pairs_markdown(pairs: dict, cfgs: dict, n_cls: int, where: str) -> list[str]:
+    rows = [(k, v) for k, v in pairs.items() if cfgs[v["a"]]["num_classes"] == n_cls]
+    if not rows:
+        return []
+    several = len({cfgs[v["a"]]["model"] for _, v in rows}) > 1
+
+    def name(label):
+        c = cfgs[label]
+        return f"{c['input']} ({c['model']})" if several else c["input"]
+
+    lines = _table_head(
+        f"Paired differences between inputs {where} ({n_cls} classes): B minus A, mean ± std "
+        "over seeds [95 % interval of a bootstrap resampling frames, on the seed-mean "
+        "accuracy]; a verdict only where the interval excludes 0:",
+        ["B", "A", "Δ mean-class", "Δ overall", "verdict"])
+    for _, v in rows:
+        lines.append("| " + " | ".join([
+            name(v["b"]), name(v["a"]), _signed_ci(v, "mean_class"), _signed_ci(v, "overall"),
+            _verdicts(v, name(v["a"]), name(v["b"]))]) + " |")
+    return lines
 
 
 def _markdown(summary: dict) -> str:
@@ -263,7 +322,8 @@ def _markdown(summary: dict) -> str:
     roots = sorted({str(c["data"]["root"]) for c in cfgs.values()})
     lines += [
         f"Data: {', '.join(sources)} ({', '.join(roots)}). "
-        "Mean ± sample standard deviation over seeds; test split, best-validation checkpoint.",
+        "Mean ± sample standard deviation over seeds [95 % interval of a bootstrap resampling "
+        "the test frames, of the seed-mean accuracy]; test split, best-validation checkpoint.",
         "",
     ]
     for n_cls, table in ((7, "Table 1"), (5, "Table 3")):
@@ -277,37 +337,39 @@ def _markdown(summary: dict) -> str:
             "|---|---|---|---|",
         ]
         for kind, c in rows:
+            g = cfgs[c]
             lines.append(
-                f"| {ROW_NAMES[kind]} | {_fmt(cfgs[c]['mean_class_accuracy'])} | "
-                f"{_fmt(cfgs[c]['overall_accuracy'])} | {len(cfgs[c]['seeds'])} |"
+                f"| {ROW_NAMES[kind]} | {_fmt_ci(g['mean_class'], g['ci95'], 'mean_class')} | "
+                f"{_fmt_ci(g['overall'], g['ci95'], 'overall')} | {len(g['seeds'])} |"
             )
         mca, oa = PAPER_OURS[n_cls]
         lines.append(f"| *paper, Ours (4D), real KITTI* | *{mca:.3f}* | *{oa:.3f}* | |")
         majority = cfgs[rows[0][1]]["majority_class_share"]
-        lines += ["", f"Majority-class share of the test objects: {majority:.3f}."]
+        lines += ["", f"Majority-class share of the test objects: {fmt_accuracy(majority)}."]
         comp = summary["comparisons"].get(str(n_cls))
         if comp:
-            d_mca, d_oa = comp["mean_class_accuracy"], comp["overall_accuracy"]
             lines += [
                 f"Ours − PointNet, paired by seed ({len(comp['paired_seeds'])}): "
-                f"mean-class {_signed(d_mca)}, overall {_signed(d_oa)}."
+                f"mean-class {_signed_ci(comp, 'mean_class')}, overall "
+                f"{_signed_ci(comp, 'overall')}: {_verdicts(comp, 'PointNet', 'Ours')}."
             ]
         methods = [ROW_NAMES[k] for k, _ in rows]
         lines += _table_head(
             f"Accuracy overall per KITTI occlusion level ({n_cls} classes):",
             ["level", "objects", *methods],
         )
-        for lv, v in cfgs[rows[0][1]]["by_occlusion"].items():
-            cells = [_fmt(cfgs[c]["by_occlusion"][lv]["overall_accuracy"]) if lv in
-                     cfgs[c]["by_occlusion"] else "n/a" for _, c in rows]
-            lines.append(f"| {lv} | {v['count']} | " + " | ".join(cells) + " |")
+        for lv, v in cfgs[rows[0][1]]["per_occlusion"].items():
+            cells = [_fmt(cfgs[c]["per_occlusion"][lv]["overall"]) if lv in
+                     cfgs[c]["per_occlusion"] else "n/a" for _, c in rows]
+            lines.append(f"| {lv} | {v['n']} | " + " | ".join(cells) + " |")
         lines += _table_head(
             f"Per-class accuracy ({n_cls} classes):", ["class", "test objects", *methods]
         )
         for name in cfgs[rows[0][1]]["class_names"]:
-            cells = [_fmt(cfgs[c]["per_class_accuracy"][name]) for _, c in rows]
+            cells = [_fmt(cfgs[c]["per_class"][name]["acc"]) for _, c in rows]
             lines.append(
-                f"| {name} | {cfgs[rows[0][1]]['class_counts'][name]} | " + " | ".join(cells) + " |"
+                f"| {name} | {cfgs[rows[0][1]]['per_class'][name]['n']} | "
+                + " | ".join(cells) + " |"
             )
         lines += [
             "",
@@ -317,6 +379,7 @@ def _markdown(summary: dict) -> str:
         ]
     seven = next((cfgs[c] for k in ("raw", "occ") if (c := _find(cfgs, 7, k))), None)
     if seven:
+        total = max(sum(v["n"] for v in seven["per_class"].values()), 1)
         lines += [
             "## Table 2: class shares of the test data (7 classes)",
             "",
@@ -324,13 +387,12 @@ def _markdown(summary: dict) -> str:
             "|---|---|---|---|",
         ]
         for name in seven["class_names"]:
-            lines.append(
-                f"| {name} | {seven['class_counts'][name]} | {seven['class_shares'][name]:.3f} | "
-                f"{PAPER_TEST_SHARES[name]:.3f} |"
-            )
+            n = seven["per_class"][name]["n"]
+            lines.append(f"| {name} | {n} | {n / total:.3f} | {PAPER_TEST_SHARES[name]:.3f} |")
         lines.append("")
     for n_cls, labels in summary.get("ablation", {}).items():
         lines += _ablation_markdown(summary, int(n_cls), labels)
+        lines += [*_pairs_markdown(summary["pairs"], cfgs, int(n_cls), "on the test split"), ""]
     if "kitti_eval" in summary:
         for n_cls in (7, 5):
             lines += _kitti_markdown(summary, n_cls)
@@ -341,9 +403,9 @@ def _ablation_markdown(summary: dict, n_cls: int, labels: Sequence[str]) -> list
     """The ablation table of one class count: a row per input mode x model."""
     cfgs = summary["configs"]
     kitti = summary.get("kitti_eval", {}).get("configs", {})
-    levels = sorted({lv for k in labels for lv in cfgs[k]["by_occlusion"]})
-    counts = {lv: next(cfgs[k]["by_occlusion"][lv]["count"] for k in labels
-                       if lv in cfgs[k]["by_occlusion"]) for lv in levels}
+    levels = sorted({lv for k in labels for lv in cfgs[k]["per_occlusion"]})
+    counts = {lv: next(cfgs[k]["per_occlusion"][lv]["n"] for k in labels
+                       if lv in cfgs[k]["per_occlusion"]) for lv in levels}
     columns = ["input", "model", "seeds", "mean-class", "overall", "Δ mean-class", "Δ overall",
                *(f"occl. {lv} (n={counts[lv]})" for lv in levels)]
     if kitti:
@@ -351,24 +413,25 @@ def _ablation_markdown(summary: dict, n_cls: int, labels: Sequence[str]) -> list
     lines = [
         f"## Ablation: input modes x models, {n_cls} classes",
         "",
-        "Test split; mean ± sample standard deviation over seeds. Δ: minus `raw` of the same "
-        "model, paired by seed. `occl. L`: accuracy overall on the test objects of KITTI "
-        "occlusion level L."
+        "Test split; mean ± sample standard deviation over seeds [95 % frame-bootstrap "
+        "interval]. Δ: minus `raw` of the same model, paired by seed [paired interval]. "
+        "`occl. L`: accuracy overall on the test objects of KITTI occlusion level L."
         + (" KITTI: on the real frames of the sim-to-real table below." if kitti else ""),
     ]
     lines += _table_head("", columns)[2:]
     for k in labels:
         c, comp = cfgs[k], cfgs[k].get("vs_raw")
-        cells = [c["input"], c["model"], str(len(c["seeds"])), _fmt(c["mean_class_accuracy"]),
-                 _fmt(c["overall_accuracy"]),
-                 _signed(comp["mean_class_accuracy"]) if comp else "",
-                 _signed(comp["overall_accuracy"]) if comp else ""]
-        cells += [_fmt(c["by_occlusion"][lv]["overall_accuracy"]) if lv in c["by_occlusion"]
+        cells = [c["input"], c["model"], str(len(c["seeds"])),
+                 _fmt_ci(c["mean_class"], c["ci95"], "mean_class"),
+                 _fmt_ci(c["overall"], c["ci95"], "overall"),
+                 _signed_ci(comp, "mean_class"), _signed_ci(comp, "overall")]
+        cells += [_fmt(c["per_occlusion"][lv]["overall"]) if lv in c["per_occlusion"]
                   else "n/a" for lv in levels]
         if kitti:
             e = kitti.get(k)
-            cells += ([_fmt(e["mean_class"]), _fmt(e["overall"]),
-                       _signed(e["vs_raw"]["mean_class"]) if e["vs_raw"] else ""]
+            cells += ([_fmt_ci(e["mean_class"], e["ci95"], "mean_class"),
+                       _fmt_ci(e["overall"], e["ci95"], "overall"),
+                       _signed_ci(e["vs_raw"], "mean_class")]
                       if e else ["n/a", "n/a", ""])
         lines.append("| " + " | ".join(cells) + " |")
     return [*lines, ""]
@@ -398,20 +461,23 @@ def _kitti_markdown(summary: dict, n_cls: int) -> list[str]:
         f"{first['min_points']} measured points). Classes without objects there (left out of "
         f"the mean-class accuracy): {', '.join(absent) if absent else 'none'}. Best-validation "
         "checkpoint of each run, its own preprocessing; mean ± sample standard deviation over "
-        "seeds; Δ: minus `raw` of the same model, paired by seed.",
+        "seeds [95 % interval of a bootstrap resampling the frames, of the seed-mean accuracy]; "
+        "Δ: minus `raw` of the same model, paired by seed [paired interval].",
     ]
     if str(Path(ev["root"]).resolve()) in trained_on:
         lines += ["", "Note: the runs were trained on this folder; these figures include "
                   "their training frames."]
     lines += _table_head("", ["input", "model", "seeds", "overall", "mean-class", "Δ overall",
-                              "Δ mean-class"])[2:]
+                              "Δ mean-class", "vs raw"])[2:]
     for k in labels:
         e = ev["configs"][k]
         comp = e["vs_raw"]
         lines.append("| " + " | ".join([
-            cfgs[k]["input"], cfgs[k]["model"], str(len(e["seeds"])), _fmt(e["overall"]),
-            _fmt(e["mean_class"]), _signed(comp["overall"]) if comp else "",
-            _signed(comp["mean_class"]) if comp else ""]) + " |")
+            cfgs[k]["input"], cfgs[k]["model"], str(len(e["seeds"])),
+            _fmt_ci(e["overall"], e["ci95"], "overall"),
+            _fmt_ci(e["mean_class"], e["ci95"], "mean_class"), _signed_ci(comp, "overall"),
+            _signed_ci(comp, "mean_class"), _verdicts(comp, "raw", cfgs[k]["input"])]) + " |")
+    lines += _pairs_markdown(ev["pairs"], cfgs, n_cls, "on real KITTI")
     lines += _table_head(f"Per-class accuracy on real KITTI ({n_cls} classes):",
                          ["class", "objects", *(method[k] for k in labels)])
     for name, v in first["per_class"].items():

@@ -347,15 +347,17 @@ def predict(
 
 
 def evaluate(
-    eval_fn, state, objects, mesh, batch_size, num_classes, names
+    eval_fn, state, objects, mesh, batch_size, num_classes, names, *, data=None, ci=False
 ) -> tuple[dict, np.ndarray]:
-    """classification_report of ``objects`` and their (N, C) probabilities."""
+    """The metrics record (``occjax.metrics.metrics_record``; bootstrap intervals with ``ci``)
+    of ``objects`` and their (N, C) probabilities."""
     probs = predict(eval_fn, state, objects, mesh, batch_size)
     preds = probs.argmax(-1) if len(objects) else np.zeros(0, np.int64)
-    report = metrics.classification_report(
-        objects.labels, preds, num_classes, names, occluded=objects.occluded
+    record = metrics.metrics_record(
+        objects.labels, preds, names, objects.frame_ids, objects.index,
+        occluded=objects.occluded, data=data, ci=ci,
     )
-    return report, probs
+    return record, probs
 
 
 # ------------------------------------------------------------------------------------ main loop
@@ -495,8 +497,8 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
                 epoch=epoch,
                 step=step,
                 lr=float(schedule(max(step - 1, 0))),
-                val_overall_accuracy=val["overall_accuracy"],
-                val_mean_class_accuracy=val["mean_class_accuracy"],
+                val_overall_accuracy=val["overall"],
+                val_mean_class_accuracy=val["mean_class"],
             )
             line = metrics.nan_to_none(line)
             val_mca = line["val_mean_class_accuracy"] or 0.0
@@ -536,8 +538,10 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
     if best_restored is None:
         raise RuntimeError(f"no checkpoint in {workdir}/checkpoints")
     best_state = put_replicated(mesh, best_restored[0])
-    test, _ = evaluate(eval_fn, best_state, datasets["test"], mesh, eval_bs, num_classes, names)
-    majority = float(max(test["class_shares"].values())) if test["count"] else float("nan")
+    test, _ = evaluate(eval_fn, best_state, datasets["test"], mesh, eval_bs, num_classes, names,
+                       data={"source": data_record["source"], "root": data_record["root"],
+                             "split": "test"}, ci=True)
+    majority = metrics.majority_share(test)
     results = metrics.nan_to_none(
         {
             "config": config.get("config_name"),
@@ -567,7 +571,8 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
         np.array(test["confusion"]), names, workdir / "confusion_matrix.png", title=title
     )
     plots.plot_per_class_accuracy(
-        {title: test["per_class_accuracy"]}, names, workdir / "per_class_accuracy.png"
+        {title: {n: v["acc"] for n, v in test["per_class"].items()}}, names,
+        workdir / "per_class_accuracy.png"
     )
     log(metrics.summary_table(results, workdir))
     return results

@@ -119,6 +119,13 @@ def test_cli_json_summary_is_the_hand_computed_one(kitti_root, run, tmp_path, ca
     for r in used:
         cm[CLASSES_7.index(r["truth"]), CLASSES_7.index(r["predicted"])] += 1
     assert summary["confusion"] == cm.tolist()
+    # the frame-bootstrap intervals hold the point figures; the record names its data
+    ci = summary["ci95"]
+    assert ci["frames"] == len({r["frame"] for r in used}) and ci["unit"] == "frame"
+    for key in ("overall", "mean_class"):
+        assert ci[key][0] <= summary[key] <= ci[key][1]
+    assert summary["data"]["source"] == "kitti" and summary["data"]["root"] == str(kitti_root)
+    assert len(summary["predictions"]["frame"]) == len(used)
 
     # --write-labels: every frame's file, predicted types and a 16th score column
     for fid in FRAMES:

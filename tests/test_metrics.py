@@ -34,18 +34,21 @@ def test_absent_class_is_nan_and_not_averaged():
     assert metrics.mean_class_accuracy(labels, preds, 4) == pytest.approx(0.5)
 
 
-def test_by_occlusion_by_hand():
-    out = metrics.accuracy_by_occlusion(LABELS, PREDS, OCCL, 3)
+# frame of each object: frames "a" (objects 0-3), "b" (4-7), "c" (8, 9)
+FRAMES = np.array(["a"] * 4 + ["b"] * 4 + ["c"] * 2)
+
+
+def test_record_by_occlusion_by_hand():
+    rec = metrics.metrics_record(LABELS, PREDS, ("a", "b", "c"), FRAMES, occluded=OCCL, ci=False)
+    out = rec["per_occlusion"]
     # level 0: objects 0, 1, 5 all right; level 1: objects 2 (right), 3 (wrong), 6 (right);
     # level 2: objects 4 (wrong), 7 (wrong); level 3: objects 8, 9 right.
-    assert [out[k]["count"] for k in range(4)] == [3, 3, 2, 2]
-    assert out[0]["overall_accuracy"] == 1.0
-    assert out[1]["overall_accuracy"] == pytest.approx(2 / 3)
-    assert out[1]["mean_class_accuracy"] == pytest.approx(
-        (1 / 2 + 1) / 2
-    )  # class 0: 1/2, class 1: 1/1
-    assert out[2]["overall_accuracy"] == 0.0
-    assert out[3]["mean_class_accuracy"] == 1.0
+    assert [out[str(k)]["n"] for k in range(4)] == [3, 3, 2, 2]
+    assert out["0"]["overall"] == 1.0
+    assert out["1"]["overall"] == pytest.approx(2 / 3)
+    assert out["1"]["mean_class"] == pytest.approx((1 / 2 + 1) / 2)  # class 0: 1/2, class 1: 1/1
+    assert out["2"]["overall"] == 0.0
+    assert out["3"]["mean_class"] == 1.0
 
 
 def test_empty_and_invalid_inputs():
@@ -58,17 +61,31 @@ def test_empty_and_invalid_inputs():
         metrics.confusion_matrix(np.array([0, 1]), np.array([0]), 3)
 
 
-def test_report_matches_parts_and_is_json_safe():
+def test_record_matches_parts_and_is_json_safe():
     import json
 
-    rep = metrics.classification_report(LABELS, PREDS, 3, ("a", "b", "c"), occluded=OCCL)
-    json.dumps(rep, allow_nan=False)
-    assert rep["count"] == 10
-    assert rep["class_counts"] == {"a": 5, "b": 3, "c": 2}
-    assert rep["class_shares"]["a"] == pytest.approx(0.5)
-    assert rep["per_class_accuracy"]["b"] == pytest.approx(2 / 3)
-    assert rep["confusion"] == [[3, 1, 1], [1, 2, 0], [0, 0, 2]]
-    assert rep["by_occlusion"]["2"]["count"] == 2
+    rec = metrics.metrics_record(LABELS, PREDS, ("a", "b", "c"), FRAMES, occluded=OCCL,
+                                 distance=np.array([5, 15, 25, 35, 45, 5, 5, 5, 50, 60]),
+                                 data={"source": "test"}, resamples=200)
+    json.dumps(rec, allow_nan=False)
+    assert metrics.read_record(rec) is rec
+    assert rec["objects"] == 10 and rec["data"] == {"source": "test"}
+    assert rec["per_class"] == {"a": {"n": 5, "acc": pytest.approx(3 / 5)},
+                                "b": {"n": 3, "acc": pytest.approx(2 / 3)},
+                                "c": {"n": 2, "acc": 1.0}}
+    assert rec["confusion"] == [[3, 1, 1], [1, 2, 0], [0, 0, 2]]
+    assert rec["per_distance"]["40+"]["n"] == 3 and rec["per_distance"]["0-20"]["n"] == 5
+    assert rec["ci95"]["frames"] == 3 and rec["ci95"]["resamples"] == 200
+    lo, hi = rec["ci95"]["overall"]
+    assert lo <= rec["overall"] <= hi
+    assert metrics.majority_share(rec) == pytest.approx(0.5)
+    assert metrics.record_objects(rec)[("b", 4)] == (0, 2)  # object 4: class 0 read as 2
     # a level without objects gives None (NaN) rather than a number
-    rep2 = metrics.classification_report(LABELS, PREDS, 3, ("a", "b", "c"), occluded=np.zeros(10))
-    assert rep2["by_occlusion"]["3"]["overall_accuracy"] is None
+    rec2 = metrics.metrics_record(LABELS, PREDS, ("a", "b", "c"), FRAMES, occluded=np.zeros(10),
+                                  ci=False)
+    assert rec2["per_occlusion"]["3"]["overall"] is None and rec2["ci95"] is None
+
+
+def test_read_record_names_missing_keys():
+    with pytest.raises(ValueError, match="results.json.*missing.*ci95"):
+        metrics.read_record({"objects": 1, "overall": 1.0}, "results.json")

@@ -13,21 +13,29 @@ from occjax.data import CLASSES_7
 
 def _results(mca, oa, per_class, by_level, confusion_diag):
     names = list(CLASSES_7)
-    counts = {n: 10 for n in names}
+    # 70 test objects, 10 per class in 7 frames; the first confusion_diag of each class right
+    # (the predictions feed the bootstrap intervals only; the figures are the given ones)
+    truth = [c for c in range(7) for _ in range(10)]
+    pred = [c if i % 10 < confusion_diag else (c + 1) % 7 for i, c in enumerate(truth)]
     return {
         "class_names": names,
         "data": {"source": "synthetic", "root": "/tmp/x"},
         "num_objects": {"train": 1, "val": 1, "test": 70},
         "majority_class_share": 1 / 7,
         "test": {
-            "mean_class_accuracy": mca,
-            "overall_accuracy": oa,
-            "per_class_accuracy": {n: per_class for n in names},
-            "class_shares": {n: 1 / 7 for n in names},
-            "class_counts": counts,
+            "objects": 70,
+            "mean_class": mca,
+            "overall": oa,
+            "per_class": {n: {"n": 10, "acc": per_class} for n in names},
+            "classes": names,
+            "absent_classes": [],
             "confusion": (np.eye(7, dtype=int) * confusion_diag).tolist(),
-            "by_occlusion": {str(lv): {"count": 5, "overall_accuracy": acc,
-                                       "mean_class_accuracy": acc} for lv, acc in by_level.items()},
+            "per_occlusion": {str(lv): {"n": 5, "overall": acc, "mean_class": acc}
+                              for lv, acc in by_level.items()},
+            "ci95": None,
+            "data": None,
+            "predictions": {"frame": [f"{i % 7:06d}" for i in range(70)],
+                            "index": list(range(70)), "truth": truth, "predicted": pred},
         },
     }
 
@@ -48,19 +56,19 @@ def test_summary_tables_and_paired_differences(tmp_path):
     summary = sweep.summarise(tmp_path, runs)
 
     raw = summary["configs"]["kitti7_raw"]
-    assert raw["mean_class_accuracy"]["mean"] == pytest.approx(0.62)
-    assert raw["mean_class_accuracy"]["std"] == pytest.approx(np.std([0.60, 0.64], ddof=1))
-    assert raw["per_class_accuracy"]["Car"]["mean"] == pytest.approx(0.6)
+    assert raw["mean_class"]["mean"] == pytest.approx(0.62)
+    assert raw["mean_class"]["std"] == pytest.approx(np.std([0.60, 0.64], ddof=1))
+    assert raw["per_class"]["Car"]["acc"]["mean"] == pytest.approx(0.6)
     assert raw["confusion"][0][0] == 7 and raw["confusion"][0][1] == 0  # summed over seeds
     comp = summary["comparisons"]["7"]
     assert comp["paired_seeds"] == [0, 1]
-    assert comp["mean_class_accuracy"]["mean"] == pytest.approx(((0.70 - 0.60) + (0.78 - 0.64)) / 2)
-    assert comp["mean_class_accuracy"]["std"] == pytest.approx(np.std([0.10, 0.14], ddof=1))
-    assert comp["by_occlusion_overall_accuracy"]["2"]["mean"] == pytest.approx(0.25)
+    assert comp["mean_class"]["mean"] == pytest.approx(((0.70 - 0.60) + (0.78 - 0.64)) / 2)
+    assert comp["mean_class"]["std"] == pytest.approx(np.std([0.10, 0.14], ddof=1))
+    assert comp["per_occlusion_overall"]["2"]["mean"] == pytest.approx(0.25)
 
     md = (tmp_path / "summary.md").read_text()
-    assert "| PointNet (3D) | 0.620 ± 0.028 | 0.820 ± 0.028 | 2 |" in md
-    assert "| Ours (4D) | 0.740 ± 0.057 | 0.910 ± 0.014 | 2 |" in md
+    assert "| PointNet (3D) | 0.620 ± 0.028 [" in md and "| 0.820 ± 0.028 [" in md
+    assert "| Ours (4D) | 0.740 ± 0.057 [" in md
     assert "mean-class +0.120 ± 0.028" in md
     assert "| Car | 10 | 0.143 | 0.626 |" in md  # Table 2 with the paper's share beside it
     for png in ("per_class_accuracy_7.png", "confusion_7.png"):
@@ -139,7 +147,8 @@ def _eval_rows(correct: int) -> list[dict]:
     ``correct`` right, the rest predicted Misc."""
     truth = ["Car"] * 6 + ["Pedestrian"] * 4
     return [{"truth": t, "predicted": t if i < correct else "Misc", "in_metrics": True,
-             "kitti_occluded": i % 2, "distance": 10.0 + 5 * i} for i, t in enumerate(truth)]
+             "kitti_occluded": i % 2, "distance": 10.0 + 5 * i, "frame": f"{i // 2:06d}",
+             "index": i % 2} for i, t in enumerate(truth)]
 
 
 def _fake_kitti(root):
@@ -205,11 +214,11 @@ def test_ablation_and_sim_to_real_tables(tmp_path, monkeypatch):
                                         "pointnet/kitti7_occ", "dgcnn/kitti7_raw",
                                         "dgcnn/kitti7_occ"]
     occ = cfgs["pointnet/kitti7_occ"]["vs_raw"]
-    assert occ["mean_class_accuracy"]["mean"] == pytest.approx((0.10 + 0.14) / 2)
-    assert occ["by_occlusion_overall_accuracy"]["2"]["mean"] == pytest.approx(0.25)
+    assert occ["mean_class"]["mean"] == pytest.approx((0.10 + 0.14) / 2)
+    assert occ["per_occlusion_overall"]["2"]["mean"] == pytest.approx(0.25)
     dg = cfgs["dgcnn/kitti7_occ"]["vs_raw"]  # paired with dgcnn's raw, not PointNet's
-    assert dg["overall_accuracy"]["mean"] == pytest.approx((0.05 + 0.07) / 2)
-    assert dg["overall_accuracy"]["std"] == pytest.approx(np.std([0.05, 0.07], ddof=1))
+    assert dg["overall"]["mean"] == pytest.approx((0.05 + 0.07) / 2)
+    assert dg["overall"]["std"] == pytest.approx(np.std([0.05, 0.07], ddof=1))
     assert cfgs["pointnet/kitti7_raw"]["vs_raw"] is None
     assert summary["comparisons"]["7"]["paired_seeds"] == [0, 1]  # Table 1: PointNet's rows
 
@@ -236,14 +245,14 @@ def test_ablation_and_sim_to_real_tables(tmp_path, monkeypatch):
 
     md = (root / "summary.md").read_text()
     assert "## Ablation: input modes x models, 7 classes" in md
-    assert "| occ | pointnet | 2 | 0.740 ± 0.057 | 0.910 ± 0.014 | +0.120 ± 0.028 | " in md
+    assert "| occ | pointnet | 2 | 0.740 ± 0.057 [" in md and "| +0.120 ± 0.028 [" in md
     assert "| box_fill | pointnet | 2 |" in md and "dgcnn | kitti7_box_fill" not in md
     assert "occl. 2 (n=5)" in md and "KITTI mean-class" in md
     assert f"tested on real KITTI ({kitti}): 7 classes" in md
     assert "10 objects of 1 labelled frames" in md
-    assert "| occ | pointnet | 2 | 0.850 ± 0.071 |" in md  # real KITTI overall: 0.8, 0.9
+    assert "| occ | pointnet | 2 | 0.850 ± 0.071 [" in md  # real KITTI overall: 0.8, 0.9
     assert "| Pedestrian | 4 |" in md and "occ (dgcnn)" in md
-    assert "| PointNet (3D) | 0.620 ± 0.028 | 0.820 ± 0.028 | 2 |" in md  # Table 1 still there
+    assert "| PointNet (3D) | 0.620 ± 0.028 [" in md and "| 0.820 ± 0.028 [" in md  # Table 1
 
     # --summary-only reads only the cache; a stale evaluation is reported as missing
     _write(runs[1], _axis_results("pointnet", "raw", 0.64, 0.84, {0: 0.9, 2: 0.7}) | {"x": 2})

@@ -51,8 +51,8 @@ def test_training_learns_separable_shapes(full_run):
     assert [x["epoch"] for x in lines] == [1, 2, 3, 4, 5, 6]
     assert lines[-1]["train_loss"] < 0.8 * lines[0]["train_loss"]
     # 3 balanced classes: chance is 1/3
-    assert results["test"]["overall_accuracy"] >= 0.75
-    assert results["test"]["mean_class_accuracy"] >= 0.75
+    assert results["test"]["overall"] >= 0.75
+    assert results["test"]["mean_class"] >= 0.75
     assert results["majority_class_share"] == pytest.approx(1 / 3)
     for name in ("config.json", "results.json", "confusion_matrix.png", "per_class_accuracy.png"):
         assert (workdir / name).is_file(), name
