@@ -63,6 +63,19 @@ def get_base(num_classes: int, input_mode: str, arg: str = "") -> ml_collections
     c.data.max_test_frames = 0
     c.data.min_points = 1  # objects with fewer measured points are left out (both input modes)
     c.data.frame = "centred"  # 'centred' (box centre subtracted) | 'box' (also rotated by -yaw)
+    # Mixed sources: KITTI object roots (comma-separated) whose frames join this run's data,
+    # each split by frames on its own (train / val / test as data.source's, tagged
+    # "<folder>:<frame id>"); data.mix_share > 0: that share of every training batch comes from
+    # them (the rest from data.source's data), 0: all objects pooled as they come.
+    c.data.mix_roots = ""
+    c.data.mix_share = 0.0
+    # Grouped cross-validation (occjax.folds): data.folds K > 0 splits every KITTI root's
+    # frames into K folds of whole groups (consecutive scans of one drive stay together; groups
+    # from data.group_file, lines '<frame id> <group>', else by scan continuity) and tests on
+    # fold data.fold (validation: whole groups of the others).
+    c.data.folds = 0
+    c.data.fold = 0
+    c.data.group_file = ""
     c.data.synthetic = ml_collections.ConfigDict()
     c.data.synthetic.num_frames = 160
     c.data.synthetic.seed = 0
@@ -106,6 +119,13 @@ def get_base(num_classes: int, input_mode: str, arg: str = "") -> ml_collections
     c.train.lr_decay_every_samples = 20_000  # PointNet: 200k samples; 0 = constant
     c.train.lr_min = 1e-5
     c.train.class_weighting = "none"  # 'none' | 'inverse' | 'sqrt_inverse'
+    # Fine-tuning: a training workdir whose best checkpoint gives the initial parameters and
+    # batch-norm statistics (same input and model; this run's own data, schedule, epochs and a
+    # fresh optimiser); '' = random initialisation. train.freeze: comma-separated parameter
+    # name prefixes kept at those values (e.g. 'input_tnet,mlp1'; '' = none). init_from may
+    # hold {config}, {seed}, {model}, {input}: this run's (one override for a whole sweep).
+    c.train.init_from = ""
+    c.train.freeze = ""
     c.train.host_sync_every_steps = 50  # losses reach the host (and are checked) this often
     c.train.augment = ml_collections.ConfigDict()
     c.train.augment.rotate = True

@@ -93,7 +93,8 @@ def resolve_data(
     return DataInfo("synthetic", Path(root).resolve(), f"generated synthetic scenes ({why})")
 
 
-def make_splits(root: Path, data_config: ml_collections.ConfigDict) -> dict[str, tuple[str, ...]]:
+def make_splits(root: Path, data_config: ml_collections.ConfigDict, *,
+                cross_validate: bool = True) -> dict[str, tuple[str, ...]]:
     """Frame-level train / val / test splits of a KITTI root (labelled ``training`` frames).
 
     * ``ImageSets/{train,val,test}.txt`` all present: used as they are.
@@ -103,12 +104,24 @@ def make_splits(root: Path, data_config: ml_collections.ConfigDict) -> dict[str,
       validation (checkpoint selection).
     * no split files: all frames -> test share ``data.test_fraction`` then validation share
       ``data.val_fraction`` of the rest, both with ``split_frames``.
+    * ``data.folds`` K > 0: grouped cross-validation, fold ``data.fold``
+      (``occjax.folds.fold_splits``; groups from ``data.group_file`` or by scan continuity):
+      consecutive scans of one drive never straddle train, val and test (not with
+      ``cross_validate`` False: the synthetic scenes keep their own split).
     ``data.max_{train,val,test}_frames`` (0 = all) then keep the first frames of each split.
     The splits are pairwise disjoint (a ValueError names a frame in two of them).
     """
     sets = Path(root) / "ImageSets"
     seed = int(data_config.split_seed)
-    if all((sets / f"{n}.txt").is_file() for n in SPLITS):
+    folds = int(data_config.get("folds", 0)) if cross_validate else 0
+    if folds:  # grouped cross-validation: fold data.fold of data.folds (occjax.folds)
+        from occjax import folds as folds_lib
+
+        frames = list_frames(root)
+        groups = folds_lib.frame_groups(root, frames, data_config.get("group_file", "") or None)
+        splits = folds_lib.fold_splits(frames, groups, folds, int(data_config.get("fold", 0)),
+                                       float(data_config.val_fraction), seed)
+    elif all((sets / f"{n}.txt").is_file() for n in SPLITS):
         splits = {n: read_split_file(sets / f"{n}.txt") for n in SPLITS}
     elif (sets / "train.txt").is_file() and (sets / "val.txt").is_file():
         train, val = split_frames(
@@ -124,7 +137,9 @@ def make_splits(root: Path, data_config: ml_collections.ConfigDict) -> dict[str,
         if cap > 0:
             splits[name] = tuple(splits[name][:cap])
         if not splits[name]:
-            raise ValueError(f"split {name!r} of {root} has no frames")
+            raise ValueError(f"split {name!r} of {root} has no frames"
+                             + (f" (fold {data_config.get('fold', 0)} of {folds})" if folds
+                                else ""))
     for i, a in enumerate(SPLITS):
         for b in SPLITS[i + 1 :]:
             both = sorted(set(splits[a]) & set(splits[b]))
@@ -197,16 +212,16 @@ def prepare_datasets(
     if info is None:
         info = resolve_data(config.data, progress=False, generate=False)
     log(f"data: {info.source} at {info.root} ({info.how})")
-    splits = make_splits(info.root, config.data)
+    splits = make_splits(info.root, config.data, cross_validate=info.source == "kitti")
     settings = frame_settings(config)
     mode = input_pipeline.input_mode(config.input)
     cache_dir = Path(config.data.cache_dir) / "preprocessed"
     show = progress and index == 0
 
-    def load(name: str, shard: tuple[int, int]) -> dict[str, np.ndarray]:
+    def load_root(root, frames, name: str, shard: tuple[int, int]) -> dict[str, np.ndarray]:
         return preprocess.preprocess_frames(
-            info.root,
-            splits[name],
+            root,
+            frames,
             settings,
             cache_dir=cache_dir,
             num_classes=int(config.data.num_classes),
@@ -215,6 +230,9 @@ def prepare_datasets(
             progress=show,
             desc=f"preprocess {name}" + (f" shard {shard[0]}/{shard[1]}" if shard[1] > 1 else ""),
         )
+
+    def load(name: str, shard: tuple[int, int]) -> dict[str, np.ndarray]:
+        return load_root(info.root, splits[name], name, shard)
 
     def inputs(arrays: dict[str, np.ndarray]) -> input_pipeline.Objects:
         return input_pipeline.model_inputs(
@@ -247,6 +265,14 @@ def prepare_datasets(
         if name not in datasets:
             loaded[name] = [load(name, (0, 1))]
             datasets[name] = inputs(loaded[name][0])
+    mix = mix_roots(config.data)
+    sources = None
+    if mix:
+        if sharded_train:
+            raise ValueError("data.mix_roots needs one data shard and one process (the mixed "
+                             "training batches are drawn on one host)")
+        datasets, sources = _add_mix_sources(datasets, mix, config, primary_tag=info.root.name,
+                                             load_root=load_root, inputs=inputs, log=log)
     cache = preprocess.preprocess_frames.last_stats.get("folder")
     overflow_record = {}
     for name in splits_to_load:
@@ -263,5 +289,50 @@ def prepare_datasets(
         "occlusion_overflow": overflow_record,
         "data_shards": shards,
         "processes": count,
+        "mix": sources,
     }
     return {name: datasets[name] for name in splits_to_load}, record
+
+
+def mix_roots(data_config: ml_collections.ConfigDict) -> list[Path]:
+    """The KITTI roots of ``data.mix_roots`` (comma-separated; '' = none), each checked to
+    hold labelled frames (FileNotFoundError naming the field and the folder)."""
+    roots = [Path(r.strip()) for r in str(data_config.get("mix_roots", "")).split(",")
+             if r.strip()]
+    for root in roots:
+        if not (root / "training" / "label_2").is_dir():
+            raise FileNotFoundError(f"data.mix_roots: {root} has no training/label_2 folder "
+                                    "(a KITTI object root with labelled frames)")
+    if float(data_config.get("mix_share", 0.0)) > 0 and not roots:
+        raise ValueError("data.mix_share > 0 needs data.mix_roots (the sources to mix in)")
+    return roots
+
+
+def tag_frames(objects: input_pipeline.Objects, tag: str) -> input_pipeline.Objects:
+    """``objects`` with frame ids ``"<tag>:<frame id>"`` (frames of two roots never collide)."""
+    return dataclasses.replace(objects, frame_ids=np.array(
+        [f"{tag}:{f}" for f in objects.frame_ids]))
+
+
+def _add_mix_sources(datasets, roots, config, *, primary_tag, load_root, inputs, log):
+    """The splits with the frames of every mix root added (each root split by frames on its own,
+    :func:`make_splits`); the training set a MixedObjects when ``data.mix_share`` > 0."""
+    share = float(config.data.get("mix_share", 0.0))
+    extra: dict[str, list] = {name: [] for name in datasets}
+    record = []
+    for root in roots:
+        splits = make_splits(root, config.data)
+        tag = root.resolve().name
+        for name in datasets:
+            objs = tag_frames(inputs(load_root(root, splits[name], f"{tag} {name}", (0, 1))), tag)
+            extra[name].append(objs)
+        record.append({"root": str(root.resolve()), "tag": tag,
+                       "frames": {k: len(v) for k, v in splits.items()},
+                       "objects": {k: len(v[-1]) for k, v in extra.items()}})
+        log(f"mixed in: {root} ({', '.join(f'{k} {len(v)}' for k, v in splits.items())} frames)")
+    out = {}
+    for name, objs in datasets.items():
+        parts = (tag_frames(objs, primary_tag), input_pipeline.concat_objects(extra[name]))
+        out[name] = (input_pipeline.MixedObjects(parts, (1.0 - share, share))
+                     if name == "train" and share > 0 else input_pipeline.concat_objects(parts))
+    return out, {"roots": record, "share": share}

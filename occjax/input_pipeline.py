@@ -20,7 +20,7 @@ frame, channels (x, y, z, o) with o = 1 for occlusion-modelled points. Here they
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import jax
@@ -116,26 +116,122 @@ def normalise(points: np.ndarray, boxes: np.ndarray, frame: str = "centred") -> 
     return out
 
 
+def network_inputs(arrays: dict[str, Any], mode: InputMode, frame: str = "centred"
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What the network reads of preprocessed per-object arrays (``occjax.preprocess`` /
+    ``occjax.frame.process_frame``), every object kept: training, ``predict`` and
+    ``evaluate`` all build their inputs here.
+
+    Returns (points (N, P, D) float32: the mode's sample normalised (``frame``) and cut to its
+    channels, mask (N, P) bool, globals (N, G) float32: the box's l, w, h in m for a mode with
+    ``box_size``, else G = 0).
+    """
+    boxes = arrays["box"]
+    points = normalise(arrays[f"points_{mode.sample}"], boxes, frame)[..., : mode.channels]
+    glob = (np.asarray(boxes)[:, 3:6].astype(np.float32) if mode.box_size
+            else np.zeros((len(boxes), 0), np.float32))
+    return points, np.asarray(arrays[f"mask_{mode.sample}"]), glob
+
+
 def model_inputs(arrays: dict[str, Any], mode: InputMode, *, frame: str = "centred",
                  min_points: int = 1) -> Objects:
     """Preprocessed per-object arrays (``occjax.preprocess``) -> the network's Objects.
 
     Keeps the objects with at least ``min_points`` measured points (the same objects for every
-    input mode), takes the mode's sample, normalises it (``frame``) and keeps its channels.
+    input mode) and takes their :func:`network_inputs`.
     """
     keep = arrays["n_points"] >= int(min_points)
-    boxes = arrays["box"][keep]
-    points = normalise(arrays[f"points_{mode.sample}"][keep], boxes, frame)
+    kept = {k: arrays[k][keep] for k in ("box", f"points_{mode.sample}", f"mask_{mode.sample}")}
+    points, mask, glob = network_inputs(kept, mode, frame)
     return Objects(
-        points=points[..., : mode.channels],
-        mask=arrays[f"mask_{mode.sample}"][keep],
+        points=points,
+        mask=mask,
         labels=arrays["class_id"][keep].astype(np.int32),
         occluded=arrays["occluded"][keep].astype(np.int8),
         frame_ids=arrays["frame_id"][keep],
         index=arrays["index"][keep].astype(np.int32),
-        globals=(boxes[:, 3:6].astype(np.float32) if mode.box_size
-                 else np.zeros((len(boxes), 0), np.float32)),
+        globals=glob,
     )
+
+
+def concat_objects(parts: Sequence[Objects]) -> Objects:
+    """One Objects of several (same P, D and G), in order."""
+    if len(parts) == 1:
+        return parts[0]
+    return Objects(**{f.name: np.concatenate([getattr(p, f.name) for p in parts])
+                      for f in dataclasses.fields(Objects)})
+
+
+@dataclasses.dataclass(frozen=True)
+class MixedObjects:
+    """A training set of several sources drawn in fixed shares per batch.
+
+    parts: the sources' Objects (the first is the primary one: an epoch is one pass over it);
+    shares: (len(parts),) share of every batch from each part, summing to 1
+    (:func:`mixed_batch_counts` rounds them to objects).
+    """
+
+    parts: tuple[Objects, ...]
+    shares: tuple[float, ...]
+
+    def __post_init__(self):
+        if len(self.parts) != len(self.shares) or len(self.parts) < 2:
+            raise ValueError("MixedObjects needs two or more parts with one share each")
+        if min(self.shares) <= 0 or abs(sum(self.shares) - 1.0) > 1e-6:
+            raise ValueError(f"the shares of a mixed training set must be > 0 and sum to 1, "
+                             f"got {self.shares}")
+
+    @property
+    def labels(self) -> np.ndarray:
+        return np.concatenate([p.labels for p in self.parts])
+
+    def __len__(self) -> int:
+        return sum(len(p) for p in self.parts)
+
+
+def mixed_batch_counts(shares: Sequence[float], batch_size: int) -> list[int]:
+    """Objects of each part in a batch of ``batch_size``: the parts after the first get
+    ``round(share * batch_size)`` each, the first the rest; ValueError when a part gets none."""
+    rest = [int(round(s * batch_size)) for s in shares[1:]]
+    counts = [batch_size - sum(rest), *rest]
+    if min(counts) < 1:
+        raise ValueError(f"train.batch_size={batch_size} is too small for the shares "
+                         f"{tuple(shares)} (a part would get {min(counts)} objects per batch)")
+    return counts
+
+
+def mixed_train_batches(mixed: MixedObjects, batch_size: int, seed: int, epoch: int
+                        ) -> Iterator[dict]:
+    """One epoch of batches that each hold exactly :func:`mixed_batch_counts` objects of every
+    part (the first part's objects first). An epoch is one pass over the first part in an
+    order of ``(seed, epoch, 0)``; the other parts are drawn in orders of ``(seed, epoch, part,
+    pass)``, passing over them as often as needed. Keys as :func:`train_batches`."""
+    counts = mixed_batch_counts(mixed.shares, batch_size)
+    steps = len(mixed.parts[0]) // counts[0]
+    if steps < 1:
+        raise ValueError(f"the primary training set has {len(mixed.parts[0])} objects, fewer "
+                         f"than its {counts[0]} per batch")
+    orders = []
+    for j, (part, k) in enumerate(zip(mixed.parts, counts, strict=True)):
+        if len(part) == 0:
+            raise ValueError(f"part {j} of the mixed training set has no objects")
+        need, passes, order = steps * k, 0, []
+        while sum(map(len, order)) < need:
+            key = [seed, epoch, j] if j == 0 else [seed, epoch, j, passes]
+            order.append(np.random.default_rng(key).permutation(len(part)))
+            passes += 1
+        orders.append(np.concatenate(order)[:need])
+    for i in range(steps):
+        rows = [take(part, orders[j][i * k:(i + 1) * k])
+                for j, (part, k) in enumerate(zip(mixed.parts, counts, strict=True))]
+        yield {key: np.concatenate([r[key] for r in rows])
+               for key in ("points", "mask", "globals", "labels")}
+
+
+def take(objects: Objects, idx: np.ndarray) -> dict[str, np.ndarray]:
+    """The batch arrays (points, mask, globals, labels) of ``objects[idx]``."""
+    return {"points": objects.points[idx], "mask": objects.mask[idx],
+            "globals": objects.globals[idx], "labels": objects.labels[idx]}
 
 
 def num_train_steps(n: int, batch_size: int) -> int:

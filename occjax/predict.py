@@ -87,12 +87,8 @@ def classify(trained: Trained, arrays: dict[str, np.ndarray], batch_size: int = 
              ) -> np.ndarray:
     """(M, C) class probabilities of preprocessed per-object arrays (``process_frame``, or
     the concatenation of several frames'), every object kept."""
-    mode = trained.mode
-    points = input_pipeline.normalise(arrays[f"points_{mode.sample}"], arrays["box"],
-                                      trained.config.data.frame)[..., : mode.channels]
-    mask = arrays[f"mask_{mode.sample}"]
-    glob = (arrays["box"][:, 3:6].astype(np.float32) if mode.box_size
-            else np.zeros((len(points), 0), np.float32))
+    points, mask, glob = input_pipeline.network_inputs(arrays, trained.mode,
+                                                       trained.config.data.frame)
     out = []
     for start in range(0, len(points), batch_size):
         sl = slice(start, start + batch_size)

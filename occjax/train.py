@@ -139,6 +139,100 @@ def init_state(params: Any, batch_stats: Any, tx: optax.GradientTransformation) 
     return TrainState(jnp.zeros((), jnp.int32), params, batch_stats, tx.init(params))
 
 
+class InitFromMismatch(ValueError):
+    """``train.init_from`` names a run whose checkpoint does not fit this run's model."""
+
+
+# What must equal between a run and the run it is fine-tuned from (the network's structure).
+INIT_FROM_MUST_MATCH = ("input", "model.name", "model.width", "model.k", "data.num_classes")
+
+
+def _get(config, key: str):
+    node = config
+    for part in key.split("."):
+        node = node.get(part) if hasattr(node, "get") else None
+    return node
+
+
+def init_from_workdir(config: ml_collections.ConfigDict) -> Path:
+    """The workdir of ``train.init_from`` with ``{config}``, ``{seed}``, ``{model}`` and
+    ``{input}`` replaced by this run's config name, seed, model.name and input (so that one
+    override serves every run of a sweep, e.g. ``experiments/syn/{model}/{config}/seed{seed}``)."""
+    text = str(config.train.init_from)
+    try:
+        return Path(text.format(config=config.get("config_name"), seed=int(config.seed),
+                                model=config.model.name, input=config.input))
+    except (KeyError, IndexError, ValueError) as err:
+        raise InitFromMismatch(f"train.init_from={text!r}: only {{config}}, {{seed}}, "
+                               f"{{model}} and {{input}} can be filled in ({err})") from err
+
+
+def init_from_checkpoint(config: ml_collections.ConfigDict, like: TrainState
+                         ) -> tuple[Any, Any, dict[str, Any]]:
+    """(params, batch_stats, record) of the best checkpoint of the workdir
+    ``config.train.init_from``, with the structure of ``like``.
+
+    InitFromMismatch (a ValueError) naming the field or the arrays when that run's input,
+    model or class count differ from this one's or its checkpoint does not fit; the record
+    (workdir, epoch, config, val_mean_class_accuracy) goes to results.json.
+    """
+    from occjax.checkpoints import CheckpointMismatch
+
+    src = init_from_workdir(config)
+    path = src / "config.json"
+    if not path.is_file():
+        raise InitFromMismatch(f"train.init_from={src}: {path} not found (not a training "
+                               "workdir)")
+    source = config_lib.from_json_dict(json.loads(path.read_text()))
+    for key in INIT_FROM_MUST_MATCH:
+        mine, theirs = _get(config, key), _get(source, key)
+        if mine != theirs:
+            raise InitFromMismatch(f"train.init_from={src}: that run has {key}={theirs!r}, this "
+                                   f"one {key}={mine!r}; fine-tuning needs the same input and "
+                                   "model")
+    if not (src / "checkpoints").is_dir():
+        raise InitFromMismatch(f"train.init_from={src}: no checkpoints folder")
+    ckpt = Checkpoints(src, read_only=True)
+    try:
+        epoch = ckpt.best_epoch()
+        if epoch is None:
+            raise InitFromMismatch(f"train.init_from={src}: the run saved no epoch")
+        restored = ckpt.restore(epoch, like)
+    except CheckpointMismatch as err:
+        raise InitFromMismatch(f"train.init_from={src}: {err}") from err
+    finally:
+        ckpt.close()
+    state, meta = restored
+    return state.params, state.batch_stats, {
+        "workdir": str(src.resolve()), "epoch": int(epoch), "config": source.get("config_name"),
+        "val_mean_class_accuracy": meta.get("best", {}).get("val_mean_class_accuracy")}
+
+
+def trainable_mask(params: Any, freeze: str) -> Any | None:
+    """A pytree like ``params`` of 1.0 (trained) / 0.0 (kept: the name equals or starts with a
+    prefix of the comma-separated ``freeze`` followed by '.'), or None when nothing is frozen.
+    ValueError naming a prefix that matches no parameter, with the valid top-level names."""
+    from occjax.checkpoints import named_leaves
+
+    prefixes = [p.strip() for p in str(freeze).split(",") if p.strip()]
+    if not prefixes:
+        return None
+    names = list(named_leaves(params))
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+
+    def frozen(name):
+        return any(name == p or name.startswith(p + ".") for p in prefixes)
+
+    for p in prefixes:
+        if not any(name == p or name.startswith(p + ".") for name in names):
+            top = sorted({n.split(".")[0] for n in names})
+            raise ValueError(f"train.freeze={freeze!r}: {p!r} names no parameter; top-level "
+                             f"names: {', '.join(top)}")
+    return jax.tree_util.tree_unflatten(
+        treedef, [jnp.float32(0.0 if frozen(n) else 1.0) for n, _ in zip(names, leaves,
+                                                                            strict=True)])
+
+
 def class_weights(labels: np.ndarray, num_classes: int, mode: str) -> np.ndarray:
     """(C,) float32 loss weight per class.
 
@@ -179,13 +273,15 @@ def make_train_step(
     augment: input_pipeline.AugmentConfig,
     regularizer_weight: float,
     weights: np.ndarray,
+    trainable: Any | None = None,
 ) -> Callable:
     """Pure train step ``(state, batch, rng) -> (state, metrics)`` (not yet jit-compiled).
 
     ``batch``: points (B, P, D) f32, mask (B, P) bool, globals (B, G) f32, labels (B,) int32.
     ``metrics``: loss (total), ce, reg, correct (number right), count (B), all scalars. Batch
     norm uses the batch statistics and its running averages come out updated; dropout and
-    augmentation keys are derived from ``fold_in(rng, state.step)``.
+    augmentation keys are derived from ``fold_in(rng, state.step)``. ``trainable``
+    (:func:`trainable_mask`): the updates of parameters with 0 are dropped (kept as they are).
     """
     weights = jnp.asarray(weights, jnp.float32)
 
@@ -219,6 +315,8 @@ def make_train_step(
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         (loss, (logits, new_stats, ce, reg)), grads = grad_fn(state.params)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        if trainable is not None:
+            updates = jax.tree_util.tree_map(lambda u, m: u * m, updates, trainable)
         params = optax.apply_updates(state.params, updates)
         out = {
             "loss": loss,
@@ -282,7 +380,7 @@ def check_finite(losses: Sequence[float], first_step: int, epoch: int) -> None:
 def train_epoch(
     train_fn: Callable,
     state: TrainState,
-    objects: input_pipeline.Objects | TrainShards,
+    objects: input_pipeline.Objects | TrainShards | input_pipeline.MixedObjects,
     mesh: Mesh,
     rng: jax.Array,
     *,
@@ -295,8 +393,12 @@ def train_epoch(
     """One epoch over ``objects`` (Objects: one shard; TrainShards: this process's shards, with
     ``sizes`` those of all shards) in the order of :func:`sharded_train_batches`; losses reach
     the host every ``host_sync_every`` steps (and are checked). Returns (state, mean metrics)."""
-    if not isinstance(objects, TrainShards):
-        objects = TrainShards(1, {0: objects})
+    if isinstance(objects, input_pipeline.MixedObjects):
+        batches = input_pipeline.mixed_train_batches(objects, batch_size, seed, epoch)
+    else:
+        if not isinstance(objects, TrainShards):
+            objects = TrainShards(1, {0: objects})
+        batches = sharded_train_batches(objects, batch_size, seed, epoch, sizes)
     step0 = int(jax.device_get(state.step))
     pending, losses, correct, count, steps = [], [], 0, 0, 0
     t0 = time.perf_counter()
@@ -310,7 +412,7 @@ def train_epoch(
         count += sum(int(m["count"]) for m in host)
         pending.clear()
 
-    for batch in sharded_train_batches(objects, batch_size, seed, epoch, sizes):
+    for batch in batches:
         state, out = train_fn(state, put_local_batch(mesh, batch), rng)
         pending.append(out)
         steps += 1
@@ -420,9 +522,13 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
             "frames": {},
         }
     data_seconds = time.perf_counter() - t_data
-    train_data = train_shards(datasets["train"], num_shards)
-    sizes = shard_sizes(train_data)
-    train_counts = label_counts(train_data, num_classes)
+    if isinstance(datasets["train"], input_pipeline.MixedObjects):  # mixed sources, 1 shard
+        train_data, sizes = datasets["train"], None
+        train_counts = np.bincount(train_data.labels, minlength=num_classes)[:num_classes]
+    else:
+        train_data = train_shards(datasets["train"], num_shards)
+        sizes = shard_sizes(train_data)
+        train_counts = label_counts(train_data, num_classes)
     num_objects = {}
     for name, objs in datasets.items():
         counts = (
@@ -442,6 +548,12 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
     init_key, rng = jax.random.split(jax.random.key(int(config.seed)))
     model_def, params, batch_stats = build_model(config, init_key)
     tx, schedule = make_optimizer(train_cfg)
+    init_record = None
+    if train_cfg.get("init_from", ""):  # fine-tuning (a resumed run restores its own below)
+        params, batch_stats, init_record = init_from_checkpoint(
+            config, init_state(params, batch_stats, tx))
+        log(f"initialised from {init_record['workdir']} epoch {init_record['epoch']}")
+    trainable = trainable_mask(params, train_cfg.get("freeze", ""))
     weights = class_weights_from_counts(train_counts, train_cfg.class_weighting)
     mesh = make_mesh()
     train_fn, eval_fn = compile_steps(
@@ -452,6 +564,7 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
             augment=input_pipeline.AugmentConfig(**train_cfg.augment.to_dict()),
             regularizer_weight=float(config.model.regularizer_weight),
             weights=weights,
+            trainable=trainable,
         ),
         make_eval_step(model_def),
     )
@@ -549,6 +662,7 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
             "input": config.input,
             "model": config.model.name,
             "data": data_record,
+            "init_from": init_record,
             "data_seconds": data_seconds,
             "best_epoch": best["epoch"],
             "best_val_mean_class_accuracy": best["val_mean_class_accuracy"],
