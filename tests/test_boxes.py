@@ -7,7 +7,16 @@ import dataclasses
 import numpy as np
 import pytest
 
-from occjax.data import frame_objects
+from occjax.data import (
+    box_bottom_z,
+    box_corners,
+    boxes_to_camera,
+    frame_objects,
+    labels_to_boxes,
+    load_frame,
+    points_in_boxes,
+    project_velo_to_image,
+)
 from occjax.data.boxes import (
     MIN_SIZE_FACTOR,
     BoxNoise,
@@ -16,15 +25,6 @@ from occjax.data.boxes import (
     perturb_boxes,
     perturb_frame,
     wrap_angle,
-)
-from occjax.data import (
-    box_bottom_z,
-    box_corners,
-    boxes_to_camera,
-    labels_to_boxes,
-    load_frame,
-    points_in_boxes,
-    project_velo_to_image,
 )
 
 FRAMES = [f"{i:06d}" for i in range(20)]
