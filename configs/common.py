@@ -63,6 +63,10 @@ def get_base(num_classes: int, input_mode: str, arg: str = "") -> ml_collections
     c.data.max_test_frames = 0
     c.data.min_points = 1  # objects with fewer measured points are left out (both input modes)
     c.data.frame = "centred"  # 'centred' (box centre subtracted) | 'box' (also rotated by -yaw)
+    # every box of the run's data perturbed before preprocessing, as a detector's would be
+    # (occjax.data.boxes.perturb_frame; standard deviations; all 0 = the labelled boxes)
+    c.data.box_noise = ml_collections.ConfigDict(
+        {"centre_m": 0.0, "size_frac": 0.0, "yaw_deg": 0.0, "seed": 0})
     c.data.synthetic = ml_collections.ConfigDict()
     c.data.synthetic.num_frames = 160
     c.data.synthetic.seed = 0

@@ -22,6 +22,7 @@ import ml_collections
 import numpy as np
 
 from occjax import input_pipeline, preprocess
+from occjax.data.boxes import BoxNoise
 from occjax.data.dataset import find_kitti_root, list_frames
 from occjax.data.splits import read_split_file, split_frames
 from occjax.frame import FrameSettings
@@ -157,6 +158,16 @@ def frame_settings(config: ml_collections.ConfigDict) -> FrameSettings:
     )
 
 
+def data_box_noise(data_config: ml_collections.ConfigDict) -> tuple[BoxNoise, int] | None:
+    """(BoxNoise, seed) of ``data.box_noise`` (every split's boxes perturbed before
+    preprocessing), None where it is zero or absent (configs written without it)."""
+    section = data_config.get("box_noise")
+    if section is None:
+        return None
+    noise = BoxNoise(float(section.centre_m), float(section.size_frac), float(section.yaw_deg))
+    return None if noise.is_zero else (noise, int(section.seed))
+
+
 def overflow_note(arrays: dict[str, np.ndarray], name: str) -> tuple[dict, str | None]:
     """(record, warning or None) of the points the occlusion capacities could not hold."""
     overflow = np.asarray(arrays["overflow"])
@@ -201,6 +212,7 @@ def prepare_datasets(
     settings = frame_settings(config)
     mode = input_pipeline.input_mode(config.input)
     cache_dir = Path(config.data.cache_dir) / "preprocessed"
+    box_noise = data_box_noise(config.data)
     show = progress and index == 0
 
     def load(name: str, shard: tuple[int, int]) -> dict[str, np.ndarray]:
@@ -214,6 +226,7 @@ def prepare_datasets(
             shard=shard,
             progress=show,
             desc=f"preprocess {name}" + (f" shard {shard[0]}/{shard[1]}" if shard[1] > 1 else ""),
+            box_noise=box_noise,
         )
 
     def inputs(arrays: dict[str, np.ndarray]) -> input_pipeline.Objects:

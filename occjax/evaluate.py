@@ -34,6 +34,12 @@ every non-DontCare line with the predicted class as its type and the predicted p
 an object predicted ``Vehicle`` keeps its input type when that is Car, Van or Truck (the model
 does not tell those apart) and is written ``Car`` otherwise. ``--cache DIR`` reads and fills the
 preprocessing cache there (``occjax.preprocess``; frames with their own labels only).
+
+``--box-noise CENTRE_M,SIZE_FRAC,YAW_DEG`` (e.g. ``0.2,0.1,5``) perturbs every box before the
+per-frame processing, as a detector's boxes would be (``occjax.data.boxes.perturb_frame``:
+Gaussian errors with these standard deviations, seeded by ``--box-noise-seed`` and the frame):
+the object's points are those inside the perturbed box, and every input is computed from it.
+The summary records the noise (``box_noise``); without the flag the boxes are the labels'.
 """
 
 from __future__ import annotations
@@ -53,6 +59,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from occjax import metrics, predict, preprocess
+from occjax.data.boxes import BoxNoise, parse_box_noise, perturb_frame
 from occjax.data.classes import IGNORED, class_index
 from occjax.data.dataset import list_frames
 from occjax.data.kitti import (
@@ -132,8 +139,8 @@ def _frame_ids(root, split: str, frame_ids, labels_dir) -> list[str]:
 
 def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | None = None,
                     split: str = "training", labels_dir=None, batch_size: int = 128, *,
-                    cache_dir=None, progress: bool = False
-                    ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+                    cache_dir=None, progress: bool = False, box_noise: BoxNoise | None = None,
+                    box_noise_seed: int = 0) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Every object of the frames classified by ``trained`` (see the module docstring).
 
     Args:
@@ -142,6 +149,8 @@ def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | N
       labels_dir: folder of ``<id>.txt`` label files used instead of the frames' own.
       cache_dir: read / fill the preprocessing cache there (``occjax.preprocess``; the same
         arrays as ``process_frame``); only without ``labels_dir``.
+      box_noise: every box perturbed first (``perturb_frame`` with ``box_noise_seed``); not
+        with ``cache_dir`` (the cache holds the exact boxes' arrays).
     Returns:
       (rows, summary): one dict per object in frame then label order, and :func:`summarise`.
     """
@@ -151,6 +160,10 @@ def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | N
     if int(batch_size) < 1:
         raise ValueError(f"batch size must be >= 1, got {batch_size}")
     ids = _frame_ids(root, split, frame_ids, labels_dir)
+    noisy = box_noise is not None and not box_noise.is_zero
+    if noisy and cache_dir is not None:
+        raise ValueError("the preprocessing cache holds the exact boxes: leave out the cache "
+                         "with box noise")
     settings = frame_settings(config)
     folder = (preprocess.cache_folder(root, split, settings, cache_dir)
               if cache_dir is not None and labels_dir is None else None)
@@ -199,6 +212,8 @@ def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | N
             else:
                 labels = None if labels_dir is None else label_file(root, split, fid, labels_dir)
                 frame = predict.frame_with_labels(root, fid, split, labels)
+                if noisy:
+                    frame = perturb_frame(frame, box_noise, box_noise_seed)
                 arrays = process_frame(frame, settings)
             if len(arrays["index"]):
                 pending.append((fid, {k: arrays[k] for k in keep}))
@@ -212,7 +227,9 @@ def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | N
                    labels=None if labels_dir is None else str(labels_dir),
                    input=str(config.input), model=str(config.model.name),
                    num_classes=num_classes, min_points=min_points,
-                   config=config.get("config_name"))
+                   config=config.get("config_name"),
+                   box_noise=({**box_noise._asdict(), "seed": int(box_noise_seed)}
+                              if noisy else None))
     return rows, summary
 
 
@@ -328,6 +345,9 @@ def format_summary(summary: dict[str, Any], workdir="") -> str:
     names = summary["classes"]
     where = Path(summary["root"]) / summary["split"]
     labels = f" with labels from {summary['labels']}" if summary.get("labels") else ""
+    if summary.get("box_noise"):
+        labels += " and boxes perturbed by {centre_m:g} m / {size_frac:g} / {yaw_deg:g} deg " \
+            "(seed {seed})".format(**summary["box_noise"])
     lines = [
         f"== {workdir or summary.get('config') or 'run'} ({summary['config']}, input "
         f"{summary['input']}, {summary['model']}, {summary['num_classes']} classes) on {where}"
@@ -401,7 +421,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--cache", default=None, metavar="DIR",
                         help="read / fill the preprocessing cache under DIR (e.g. "
                         "data/preprocessed; not with --labels)")
+    parser.add_argument("--box-noise", default=None, metavar="C,S,Y",
+                        help="perturb every box first: Gaussian centre (m per axis), relative "
+                        "size and yaw (degrees) errors, e.g. 0.2,0.1,5 (not with --cache)")
+    parser.add_argument("--box-noise-seed", type=int, default=0, metavar="N",
+                        help="seed of the box noise (default 0; with the frame number)")
     args = parser.parse_args(argv)
+    try:
+        box_noise = None if args.box_noise is None else parse_box_noise(args.box_noise)
+    except ValueError as err:
+        parser.error(f"--box-noise: {err}")
+    if box_noise is not None and not box_noise.is_zero and args.cache is not None:
+        parser.error("--cache holds the exact boxes; leave it out with --box-noise")
     if args.batch_size < 1:
         parser.error(f"--batch-size must be >= 1, got {args.batch_size}")
     try:
@@ -421,7 +452,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         train.enable_compile_cache(trained.config)
         rows, summary = evaluate_folder(trained, args.root, ids, args.split, args.labels,
                                         args.batch_size, cache_dir=args.cache,
-                                        progress=not args.json)
+                                        progress=not args.json, box_noise=box_noise,
+                                        box_noise_seed=args.box_noise_seed)
         summary["workdir"] = str(args.workdir)
         if args.write_labels is not None:
             write_predicted_labels(args.write_labels, args.root, args.split, ids, rows,

@@ -15,6 +15,10 @@ its share of the missing frames; files are written atomically, so a reader never
 Per object (arrays concatenated over frames by :func:`preprocess_frames`): the fields of
 ``process_frame`` plus frame_id (M,) str and class_id (M,) int32 (for the requested class count;
 IGNORED objects are left out).
+
+With box noise (``box_noise``: ``occjax.data.boxes.BoxNoise``, not zero) every frame's boxes are
+perturbed before ``process_frame`` (``perturb_frame``: one fixed draw per object from the seed
+and the frame), and the noise and its seed are part of the cache key.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from typing import NamedTuple
 import numpy as np
 from tqdm.auto import tqdm
 
+from occjax.data.boxes import BoxNoise, perturb_frame
 from occjax.data.classes import IGNORED, class_index
 from occjax.data.kitti import Frame, frame_paths, load_frame
 from occjax.files import atomic_write_bytes, atomic_write_json
@@ -55,17 +60,19 @@ PER_OBJECT = (
 )
 
 
-def cache_key(root: str | os.PathLike, split: str, settings: FrameSettings) -> str:
-    """16 hex digits of sha256 over the root's path, the split, the settings and the version."""
-    blob = json.dumps(
-        {
-            "v": CACHE_VERSION,
-            "root": str(Path(root).resolve()),
-            "split": split,
-            "settings": settings.to_json(),
-        },
-        sort_keys=True,
-    )
+def cache_key(root: str | os.PathLike, split: str, settings: FrameSettings,
+              box_noise: tuple[BoxNoise, int] | None = None) -> str:
+    """16 hex digits of sha256 over the root's path, the split, the settings and the version
+    (and the box noise with its seed, where there is one)."""
+    key = {
+        "v": CACHE_VERSION,
+        "root": str(Path(root).resolve()),
+        "split": split,
+        "settings": settings.to_json(),
+    }
+    if box_noise is not None:
+        key["box_noise"] = [*box_noise[0], int(box_noise[1])]
+    blob = json.dumps(key, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -95,9 +102,12 @@ def _load_npz(path: Path) -> dict[str, np.ndarray] | None:
         return None  # unreadable (e.g. truncated by a crash): recomputed
 
 
-def cache_folder(root, split: str, settings: FrameSettings, cache_dir) -> Path:
-    """The cache folder of (root, split, settings) under ``cache_dir``, with its settings.json."""
-    folder = Path(cache_dir) / cache_key(root, split, settings)
+def cache_folder(root, split: str, settings: FrameSettings, cache_dir,
+                 box_noise: tuple[BoxNoise, int] | None = None) -> Path:
+    """The cache folder of (root, split, settings[, (box noise, seed)]) under ``cache_dir``,
+    with its settings.json."""
+    box_noise = None if box_noise is None or box_noise[0].is_zero else box_noise
+    folder = Path(cache_dir) / cache_key(root, split, settings, box_noise)
     (folder / "frames").mkdir(parents=True, exist_ok=True)
     if not (folder / "settings.json").is_file():
         atomic_write_json(
@@ -107,6 +117,7 @@ def cache_folder(root, split: str, settings: FrameSettings, cache_dir) -> Path:
                 "split": split,
                 "settings": settings.to_json(),
                 "version": CACHE_VERSION,
+                **({} if box_noise is None else {"box_noise": [*box_noise[0], box_noise[1]]}),
             },
         )
     return folder
@@ -162,16 +173,19 @@ def cached_frame(
     settings: FrameSettings,
     files: FrameFiles | None = None,
     write: Callable[[Path, dict[str, np.ndarray]], None] | None = None,
+    box_noise: tuple[BoxNoise, int] | None = None,
 ) -> tuple[dict[str, np.ndarray], bool]:
     """(arrays of one frame, whether they were computed now): read from ``folder`` when its
     fingerprint matches the input files, else computed and written.
 
     ``files``: the frame's :func:`read_frame`, where the caller read it ahead; ``write(path,
-    arrays)``: how the computed arrays are written (default: atomically, now)."""
+    arrays)``: how the computed arrays are written (default: atomically, now); ``box_noise``:
+    (noise, seed) of ``perturb_frame``, applied before ``process_frame``."""
     files = read_frame(folder, root, split, frame_id) if files is None else files
     if files.arrays is not None:
         return files.arrays, False
-    arrays = process_frame(files.frame, settings)
+    frame = files.frame if box_noise is None else perturb_frame(files.frame, *box_noise)
+    arrays = process_frame(frame, settings)
     arrays["fingerprint"] = np.array(files.fingerprint)
     (_save_npz if write is None else write)(folder / "frames" / f"{frame_id}.npz", arrays)
     return arrays, True
@@ -189,18 +203,21 @@ def preprocess_frames(
     shard: tuple[int, int] = (0, 1),
     progress: bool = True,
     desc: str = "preprocess",
+    box_noise: tuple[BoxNoise, int] | None = None,
 ) -> dict[str, np.ndarray]:
     """Per-object arrays of ``frame_ids`` (see the module docstring), computed once and cached.
 
     Objects whose class is IGNORED for ``num_classes`` / ``person_sitting`` are left out.
     ``shard=(i, n)``: only frames ``frame_ids[i::n]`` are computed and returned (multi-process
     preprocessing; every process passes the same ``frame_ids``). The counts of frames computed
-    and read are left in ``preprocess_frames.last_stats``.
+    and read are left in ``preprocess_frames.last_stats``. ``box_noise``: (noise, seed), every
+    box perturbed first (module docstring).
     """
     index, count = shard
     if not 0 <= index < count:
         raise ValueError(f"shard {shard}: need 0 <= index < count")
-    folder = cache_folder(root, split, settings, cache_dir)
+    box_noise = None if box_noise is None or box_noise[0].is_zero else box_noise
+    folder = cache_folder(root, split, settings, cache_dir, box_noise)
     parts, computed = [], 0
     mine = list(frame_ids)[index::count]
     # The file work runs beside the computation: a reader thread fingerprints and loads the next
@@ -220,7 +237,8 @@ def preprocess_frames(
 
         for frame_id, files in tqdm(frames, total=len(mine), desc=desc, unit="frame",
                                     disable=not progress):
-            arrays, fresh = cached_frame(folder, root, split, frame_id, settings, files, write)
+            arrays, fresh = cached_frame(folder, root, split, frame_id, settings, files, write,
+                                         box_noise)
             computed += fresh
             arrays["frame_id"] = np.full(arrays["index"].shape, frame_id, dtype="U16")
             parts.append(arrays)

@@ -50,7 +50,8 @@ def read_metrics(path: Path, up_to_epoch: int) -> list[dict]:
 
 # Config fields added after runs were made, with the value that reproduces those runs: a
 # config.json without one resumes as if it held that value.
-ADDED_FIELDS = {"model.matmul_dtype": "float32"}
+ADDED_FIELDS = {"model.matmul_dtype": "float32",
+                "data.box_noise": {"centre_m": 0.0, "size_frac": 0.0, "yaw_deg": 0.0, "seed": 0}}
 
 
 def check_workdir_config(workdir: Path, config_json: dict) -> None:

@@ -226,3 +226,26 @@ def test_workdir_made_before_a_field_was_added_resumes(tmp_path):
     other["model"]["matmul_dtype"] = "bfloat16"
     with pytest.raises(ValueError, match="differs at model.matmul_dtype"):
         check_workdir_config(tmp_path, other)
+
+
+def test_box_noise_fields_are_checked_and_old_workdirs_resume(tmp_path):
+    from occjax import datasets
+    from occjax.data.boxes import BoxNoise
+    from occjax.workdir import check_workdir_config
+
+    cfg = config_lib.load_config("kitti7_occ", [
+        "data.box_noise.centre_m=0.2", "data.box_noise.yaw_deg=5", "data.box_noise.seed=3"])
+    config_lib.validate_config(cfg)
+    assert datasets.data_box_noise(cfg.data) == (BoxNoise(0.2, 0.0, 5.0), 3)
+    assert datasets.data_box_noise(config_lib.load_config("kitti7_occ").data) is None
+    with pytest.raises(config_lib.ConfigError, match="data.box_noise.size_frac=-0.1"):
+        config_lib.validate_config(config_lib.load_config("kitti7_occ",
+                                                          ["data.box_noise.size_frac=-0.1"]))
+    current = json.loads(config_lib.load_config("kitti7_occ").to_json())
+    old = json.loads(json.dumps(current))
+    del old["data"]["box_noise"]
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    check_workdir_config(tmp_path, current)  # a run made without the field: exact boxes
+    noisy = json.loads(cfg.to_json())
+    with pytest.raises(ValueError, match="differs at data.box_noise"):
+        check_workdir_config(tmp_path, noisy)

@@ -234,3 +234,37 @@ def test_the_sweep_evaluates_a_finished_run_once(kitti_root, run, tmp_path, caps
     assert cached == json.loads(json.dumps(direct))
     assert sweep.evaluate_runs(runs, folder) == []
     assert "1 cached, 0 to evaluate" in capsys.readouterr().out
+
+
+def test_box_noise_moves_every_input_to_the_perturbed_box(kitti_root, run, capsys):
+    from occjax.data import labels_to_boxes, load_frame, points_in_boxes
+    from occjax.data.boxes import BoxNoise, box_noise_draws, perturb_boxes
+
+    _, trained = run
+    frames, noise = FRAMES[:2], BoxNoise(0.3, 0.1, 5.0)
+    exact, _ = evaluate.evaluate_folder(trained, kitti_root, frames)
+    rows, summary = evaluate.evaluate_folder(trained, kitti_root, frames, box_noise=noise,
+                                             box_noise_seed=4)
+    assert summary["box_noise"] == {"centre_m": 0.3, "size_frac": 0.1, "yaw_deg": 5.0, "seed": 4}
+    for fid in frames:
+        frame = load_frame(kitti_root, fid)
+        boxes = labels_to_boxes([lab for lab in frame.labels if lab.type != "DontCare"],
+                                frame.calib)
+        moved = perturb_boxes(boxes, noise, box_noise_draws(4, fid, len(boxes)))
+        counts = points_in_boxes(frame.points, moved).sum(axis=1)
+        mine = [r for r in rows if r["frame"] == fid]
+        # the measured points are those inside the perturbed box (a point at a face may differ:
+        # float32 there, float64 here)
+        assert np.abs(np.array([r["n_points"] for r in mine]) - counts).max() <= 2
+        np.testing.assert_allclose([r["distance"] for r in mine],
+                                   np.hypot(moved[:, 0], moved[:, 1]), atol=2e-3)
+    assert [r["n_points"] for r in rows] != [r["n_points"] for r in exact]
+    zero, summary0 = evaluate.evaluate_folder(trained, kitti_root, frames, box_noise=BoxNoise())
+    assert [r["probs"] for r in zero] == [r["probs"] for r in exact]
+    assert summary0["box_noise"] is None
+    with pytest.raises(ValueError, match="exact boxes"):
+        evaluate.evaluate_folder(trained, kitti_root, frames, box_noise=noise, cache_dir="x")
+    for bad in ("0.2,0.1", "0.2,0.1,-5"):
+        with pytest.raises(SystemExit):
+            evaluate.main([str(run[0]), str(kitti_root), "--box-noise", bad])
+        assert "--box-noise" in capsys.readouterr().err
