@@ -239,13 +239,15 @@ def train_and_test(config, root, frame_ids: Sequence[str] | None = None, *, hidd
     noise = None if box_noise is None or box_noise.is_zero else box_noise
     test = folder_objects(root, ids, noise, box_noise_seed)
     rows = prediction_rows(model, test, num_classes, person_sitting, min_points)
-    summary = evaluate.summarise(rows, names)
+    box_record = None if noise is None else {**noise._asdict(), "seed": int(box_noise_seed)}
+    summary = evaluate.summarise(rows, names, data={
+        "source": "kitti", "root": str(root), "split": "training", "labels": None,
+        **({"box_noise": box_record} if noise is not None else {})})
     summary.update(frames=len(ids), root=str(root), split="training", labels=None,
                    input="box_size", model="logreg" if hidden == 0 else f"mlp{hidden}",
                    num_classes=num_classes, min_points=min_points,
                    config=config.get("config_name"), train_objects=int(keep.sum()),
-                   box_noise=(None if noise is None else
-                              {**noise._asdict(), "seed": int(box_noise_seed)}),
+                   box_noise=box_record,
                    train_box_noise=(None if train_noise is None else
                                     {**train_noise[0]._asdict(), "seed": train_noise[1]}))
     return rows, summary
