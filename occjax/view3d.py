@@ -192,18 +192,42 @@ def frame_figure(
     fig = go.Figure(traces)
     fig.update_layout(
         title={"text": title, "x": 0.01},
-        scene={"aspectmode": "data", "xaxis_title": "x (m, forward)",
-               "yaxis_title": "y (m, left)", "zaxis_title": "z (m)",
-               # behind and above the sensor, towards +x where KITTI's labels lie (the camera's
-               # field of view)
-               "camera": {"center": {"x": 0.12, "y": 0.0, "z": -0.05},
-                          "eye": {"x": -0.45, "y": -0.3, "z": 0.3},
-                          "up": {"x": 0, "y": 0, "z": 1}}},
+        scene=scene_layout(scan[:, :3], boxes),
         legend={"groupclick": "toggleitem", "itemsizing": "constant", "font": {"size": 11}},
         margin={"l": 0, "r": 0, "t": 40, "b": 0},
         updatemenus=[_kind_buttons(fig_traces=traces)],
     )
     return fig
+
+
+# the camera's offset from the point it looks at, in the scene's normalised units (the longest
+# axis spans 1): behind the sensor (-x), a little to its right (-y) and above
+EYE_OFFSET = np.array([-0.4, -0.22, 0.24])
+
+
+def scene_layout(scan_xyz: np.ndarray, boxes: np.ndarray) -> dict:
+    """plotly's 3D scene for a frame: the axes spanning the drawn scan and the boxes, true to
+    scale (manual aspect ratio, the longest axis 1), the camera looking at the boxes' mean
+    centre (at 10 m ahead of the sensor without boxes) from behind and above the sensor."""
+    corners = box_corners(boxes).reshape(-1, 3) if len(boxes) else np.zeros((0, 3))
+    every = np.concatenate([np.asarray(scan_xyz, np.float64).reshape(-1, 3), corners,
+                            np.zeros((1, 3))])
+    lo, hi = every.min(axis=0), every.max(axis=0)
+    span = np.maximum(hi - lo, 1.0)
+    aspect = span / span.max()
+    focus = boxes[:, :3].mean(axis=0) if len(boxes) else np.array([10.0, 0.0, lo[2]])
+    # plotly maps the axis ranges onto [-aspect / 2, aspect / 2] in its normalised units
+    centre = (focus - (lo + hi) / 2) / span * aspect
+    eye = centre + EYE_OFFSET
+
+    def xyz(v):
+        return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+
+    axes = {f"{a}axis": {"range": [float(lo[i]), float(lo[i] + span[i])], "title": t}
+            for i, (a, t) in enumerate(zip("xyz", ("x (m, forward)", "y (m, left)", "z (m)"),
+                                           strict=True))}
+    return {**axes, "aspectmode": "manual", "aspectratio": xyz(aspect),
+            "camera": {"center": xyz(centre), "eye": xyz(eye), "up": xyz((0, 0, 1))}}
 
 
 def _kind_buttons(fig_traces) -> dict:
