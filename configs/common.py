@@ -1,4 +1,4 @@
-"""Shared base of the experiment configs (configs/kitti{7,5}_{occ,raw}.py).
+"""Shared base of the experiment configs (configs/kitti{7,5}_<input>.py).
 
 ``get_base(num_classes, input_mode, arg)`` builds the whole config; the experiment files only
 choose the class count (7 or 5) and ``config.input``, the one field that says what the network
@@ -7,9 +7,10 @@ points, the paper; ``'raw'`` 3D x, y, z of the measured points only, plain Point
 controls ``raw_box``, ``box_fill``, ``occ_self``, ``occ_obstacle``). The sample, the channels and
 the model's global features all follow from it. Presets (``arg``):
 
-* ``''`` (default, what ``make exp`` runs): CPU preset, about 10 min on 2 CPU cores with the
-  synthetic scenes (generation + preprocessing + training + test).
-* ``'small'``: a smaller CPU preset (a couple of minutes; smoke runs).
+* ``''`` (default, what ``make exp`` runs): the CPU preset, 160 synthetic frames, PointNet width
+  0.25, 128 points, 40 epochs (a few minutes on 2 CPU cores, generation and preprocessing
+  included; experiments/README.md has the measured time).
+* ``'small'``: a smaller CPU preset for smoke runs: 40 frames, width 0.125, 64 points, 8 epochs.
 * ``'paper'``: the paper's setting (full PointNet, PointNet's optimiser schedule, all frames).
 
 Every number the experiment uses lives here: the ground and occlusion sections hold every field
@@ -31,7 +32,8 @@ def _fields(cls) -> ml_collections.ConfigDict:
 
 
 def get_base(num_classes: int, input_mode: str, arg: str = "") -> ml_collections.ConfigDict:
-    """The config for ``num_classes`` (7 or 5), ``input_mode`` ('occ' / 'raw'), preset ``arg``."""
+    """The config for ``num_classes`` (7 or 5), ``input_mode`` (one of
+    ``occjax.input_pipeline.INPUT_MODES``) and preset ``arg``."""
     from occjax.ground import GroundConfig
     from occjax.occlusion import OcclusionConfig
     from occjax.synthetic import SceneConfig
@@ -63,6 +65,23 @@ def get_base(num_classes: int, input_mode: str, arg: str = "") -> ml_collections
     c.data.max_test_frames = 0
     c.data.min_points = 1  # objects with fewer measured points are left out (both input modes)
     c.data.frame = "centred"  # 'centred' (box centre subtracted) | 'box' (also rotated by -yaw)
+    # Mixed sources: KITTI object roots (comma-separated) whose frames join this run's data,
+    # each split by frames on its own (train / val / test as data.source's, tagged
+    # "<folder>:<frame id>"); data.mix_share > 0: that share of every training batch comes from
+    # them (the rest from data.source's data), 0: all objects pooled as they come.
+    c.data.mix_roots = ""
+    c.data.mix_share = 0.0
+    # Grouped cross-validation (occjax.folds): data.folds K > 0 splits every KITTI root's
+    # frames into K folds of whole groups (consecutive scans of one drive stay together; groups
+    # from data.group_file, lines '<frame id> <group>', else by scan continuity) and tests on
+    # fold data.fold (validation: whole groups of the others).
+    c.data.folds = 0
+    c.data.fold = 0
+    c.data.group_file = ""
+    # every box of the run's data perturbed before preprocessing, as a detector's would be
+    # (occjax.data.boxes.perturb_frame; standard deviations; all 0 = the labelled boxes)
+    c.data.box_noise = ml_collections.ConfigDict(
+        {"centre_m": 0.0, "size_frac": 0.0, "yaw_deg": 0.0, "seed": 0})
     c.data.synthetic = ml_collections.ConfigDict()
     c.data.synthetic.num_frames = 160
     c.data.synthetic.seed = 0
@@ -75,8 +94,8 @@ def get_base(num_classes: int, input_mode: str, arg: str = "") -> ml_collections
     # --- occlusion (occjax.occlusion) and sampling ---------------------------------------------
     c.occlusion = _fields(OcclusionConfig)
     # The library defaults are sized on real KITTI frames (no overflow on ../shared); the synthetic
-    # streets are more crowded, and there the defaults dropped ~63k occluded points in 50 frames
-    # (`python -m occjax.bench quality`). These capacities drop ~1.9k; what still overflows is
+    # streets are more crowded, so the experiments bound the capacities higher (fewer dropped
+    # occluded points: `python -m occjax.bench quality` counts them). What still overflows is
     # reported by preprocessing and recorded in results.json (data.occlusion_overflow).
     c.occlusion.max_pool_rays = 131072
     c.occlusion.max_rays_per_object = 32768
@@ -106,6 +125,13 @@ def get_base(num_classes: int, input_mode: str, arg: str = "") -> ml_collections
     c.train.lr_decay_every_samples = 20_000  # PointNet: 200k samples; 0 = constant
     c.train.lr_min = 1e-5
     c.train.class_weighting = "none"  # 'none' | 'inverse' | 'sqrt_inverse'
+    # Fine-tuning: a training workdir whose best checkpoint gives the initial parameters and
+    # batch-norm statistics (same input and model; this run's own data, schedule, epochs and a
+    # fresh optimiser); '' = random initialisation. train.freeze: comma-separated parameter
+    # name prefixes kept at those values (e.g. 'input_tnet,mlp1'; '' = none). init_from may
+    # hold {config}, {seed}, {model}, {input}: this run's (one override for a whole sweep).
+    c.train.init_from = ""
+    c.train.freeze = ""
     c.train.host_sync_every_steps = 50  # losses reach the host (and are checked) this often
     c.train.augment = ml_collections.ConfigDict()
     c.train.augment.rotate = True
