@@ -21,6 +21,7 @@ from typing import NamedTuple, Protocol
 import jax
 import jax.numpy as jnp
 
+
 class GPSettings(Protocol):
     """The numbers of the ground profile this module reads (``occjax.ground.GroundConfig``
     has them all; see its docstring for their meaning). Lengths in m."""
