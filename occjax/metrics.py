@@ -270,3 +270,27 @@ def seed_mean_correct(records: Sequence[dict[str, Any]], keys: Sequence | None =
         correct += np.array([o[k][1] for k in keys], np.int64) == truth
     frames = np.array([k[0] for k in keys], dtype=str)
     return keys, frames, truth, correct / len(objects)
+
+
+def pool_records(records: Sequence[dict[str, Any]], data: Any = None) -> dict[str, Any]:
+    """One metrics record of the objects of several records of disjoint test sets (e.g. the
+    folds of a cross-validation), recomputed from their predictions (per_occlusion is not kept:
+    the predictions do not hold the levels). ValueError when the classes differ or an object
+    (frame, index) is in two of them."""
+    if not records:
+        raise ValueError("no metrics record to pool")
+    names = read_record(records[0])["classes"]
+    seen: set = set()
+    cols: dict[str, list] = {"frame": [], "index": [], "truth": [], "predicted": []}
+    for r in records:
+        if read_record(r)["classes"] != names:
+            raise ValueError("the records to pool have different classes")
+        keys = set(record_objects(r))
+        if keys & seen:
+            raise ValueError(f"object {sorted(keys & seen)[0]} is in two of the pooled records")
+        seen |= keys
+        for k in cols:
+            cols[k] += list(r["predictions"][k])
+    return metrics_record(np.array(cols["truth"], np.int64), np.array(cols["predicted"], np.int64),
+                          names, np.array(cols["frame"], dtype=str),
+                          np.array(cols["index"], np.int64), data=data)

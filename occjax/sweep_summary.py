@@ -503,3 +503,112 @@ def _signed(stat: dict) -> str:
     if stat["mean"] is None:
         return "n/a"
     return f"{stat['mean']:+.3f} ± {stat['std']:.3f}" if stat["n"] > 1 else f"{stat['mean']:+.3f}"
+
+
+# ------------------------------------------------------------------ regimes (several sweeps)
+
+
+def sweep_runs(folder: Path) -> list[Run]:
+    """The finished runs of a sweep folder laid out by the axes (``<model>/<config>/seed<k>``)."""
+    runs = []
+    for workdir in sorted(Path(folder).glob("*/*/seed*")):
+        if workdir.name[4:].isdigit():
+            run = Run(workdir.parent.name, int(workdir.name[4:]), workdir,
+                      workdir.parent.parent.name)
+            if run.finished:
+                runs.append(run)
+    return runs
+
+
+def regime_tables(regimes: dict[str, Path], eval_root, reference: str | None = None) -> str:
+    """Markdown: every group of every regime (a sweep folder each, e.g. trained on synthetic
+    scenes only / then fine-tuned / mixed) on ``eval_root`` (the cached evaluations), the
+    paired differences between the inputs of each regime, and each regime minus ``reference``
+    (default: the first) per group; intervals from the frame bootstrap."""
+    evals: dict[str, dict[str, dict[int, dict]]] = {}
+    for name, folder in regimes.items():
+        for run in sweep_runs(folder):
+            ev = load_eval(run, eval_root)
+            if ev is not None:
+                evals.setdefault(name, {}).setdefault(run.label, {})[run.seed] = ev
+    if not evals:
+        raise ValueError(f"no cached evaluation on {eval_root} in "
+                         f"{', '.join(map(str, regimes.values()))}")
+    reference = reference or next(iter(regimes))
+    rank = {m: i for i, m in enumerate(INPUT_ORDER)}
+
+    def key(label):
+        model, config = label.split("/")
+        return (model, rank.get(config.split("_", 1)[1], 99))
+
+    first = next(iter(next(iter(evals.values())).values()))
+    rec = first[min(first)]
+    frames = len(set(rec["predictions"]["frame"]))
+    lines = [f"Tested on {eval_root}: {rec['objects']} objects of {frames} frames. Mean ± std "
+             "over seeds [95 % interval of a bootstrap resampling frames, of the seed-mean "
+             "accuracy].", ""]
+    lines += ["| regime | model | input | seeds | overall | mean-class | " +
+              " | ".join(rec["classes"]) + " |", "|" + "---|" * (6 + len(rec["classes"]))]
+    for name, groups in evals.items():
+        for label in sorted(groups, key=key):
+            g = aggregate(groups[label])
+            model, config = label.split("/")
+            lines.append("| " + " | ".join([
+                name, model, config.split("_", 1)[1], str(len(g["seeds"])),
+                _fmt_ci(g["overall"], g["ci95"], "overall"),
+                _fmt_ci(g["mean_class"], g["ci95"], "mean_class"),
+                *(_fmt(g["per_class"][c]["acc"]) if g["per_class"][c]["n"] else "-"
+                  for c in rec["classes"])]) + " |")
+    lines += ["", "Paired differences (B minus A, the same test objects; a verdict only "
+              "where the 95 % paired interval excludes 0):", "",
+              "| regime | B | A | Δ mean-class | Δ overall | verdict |",
+              "|---|---|---|---|---|---|"]
+    for name, groups in evals.items():
+        labels = sorted(groups, key=key)
+        for i, a in enumerate(labels):
+            for b in labels[i + 1:]:
+                if a.split("/")[0] != b.split("/")[0]:
+                    continue
+                comp = compare(groups[a], groups[b])
+                na, nb = a.split("_", 1)[1], b.split("_", 1)[1]
+                lines.append(f"| {name} | {b} | {a} | {_signed_ci(comp, 'mean_class')} | "
+                             f"{_signed_ci(comp, 'overall')} | {_verdicts(comp, na, nb)} |")
+    for name, groups in evals.items():
+        if name == reference:
+            continue
+        for label in sorted(groups, key=key):
+            if label in evals[reference]:
+                comp = compare(evals[reference][label], groups[label])
+                lines.append(f"| {name} − {reference} | {label} | {label} | "
+                             f"{_signed_ci(comp, 'mean_class')} | {_signed_ci(comp, 'overall')} | "
+                             f"{_verdicts(comp, reference, name)} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m occjax.sweep_summary --eval-kitti ROOT NAME=SWEEP_FOLDER ...``: the regime
+    tables (:func:`regime_tables`) of several sweeps' cached evaluations on ROOT."""
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(prog="python -m occjax.sweep_summary",
+                                     description=main.__doc__.split("\n")[0])
+    parser.add_argument("regimes", nargs="+", metavar="NAME=SWEEP_FOLDER")
+    parser.add_argument("--eval-kitti", required=True, metavar="ROOT")
+    args = parser.parse_args(argv)
+    regimes = {}
+    for item in args.regimes:
+        name, sep, folder = item.partition("=")
+        if not sep or not Path(folder).is_dir():
+            parser.error(f"{item!r}: expected NAME=SWEEP_FOLDER (an existing folder)")
+        regimes[name] = Path(folder)
+    try:
+        print(regime_tables(regimes, Path(args.eval_kitti)))
+    except (OSError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

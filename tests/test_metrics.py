@@ -89,3 +89,16 @@ def test_record_matches_parts_and_is_json_safe():
 def test_read_record_names_missing_keys():
     with pytest.raises(ValueError, match="results.json.*missing.*ci95"):
         metrics.read_record({"objects": 1, "overall": 1.0}, "results.json")
+
+
+def test_pooled_folds_equal_the_record_of_all_objects():
+    names = ("a", "b", "c")
+    whole = metrics.metrics_record(LABELS, PREDS, names, FRAMES, ci=False)
+    parts = [metrics.metrics_record(LABELS[s], PREDS[s], names, FRAMES[s], np.arange(10)[s],
+                                    ci=False) for s in (slice(0, 4), slice(4, 10))]
+    pooled = metrics.pool_records(parts)
+    for key in ("objects", "overall", "mean_class", "per_class", "confusion"):
+        assert pooled[key] == whole[key]
+    assert pooled["ci95"]["frames"] == 3
+    with pytest.raises(ValueError, match="in two of the pooled"):
+        metrics.pool_records([parts[0], parts[0]])
