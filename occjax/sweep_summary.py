@@ -21,20 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from occjax import bootstrap, metrics
+from occjax.data.classes import PAPER_TEST_SHARES
 from occjax.files import atomic_write_bytes, atomic_write_json
 from occjax.sweep_runs import Run, load_eval
 
 # The paper's "Ours" on real KITTI (mean-class, overall accuracy), for reference only.
 PAPER_OURS = {7: (0.784, 0.920), 5: (0.808, 0.962)}
-PAPER_TEST_SHARES = {
-    "Car": 0.626,
-    "Van": 0.108,
-    "Truck": 0.038,
-    "Pedestrian": 0.142,
-    "Cyclist": 0.036,
-    "Tram": 0.026,
-    "Misc": 0.024,
-}
 ROW_NAMES = {"raw": "PointNet (3D)", "occ": "Ours (4D)"}
 # Row order of the ablation tables: the baseline first, the paper's input last; others after.
 INPUT_ORDER = ("raw", "raw_box", "box_fill", "occ_self", "occ_obstacle", "occ")
