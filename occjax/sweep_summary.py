@@ -439,7 +439,7 @@ def _kitti_markdown(summary: dict, n_cls: int) -> list[str]:
     method = {k: f"{cfgs[k]['input']} ({cfgs[k]['model']})" if several else cfgs[k]["input"]
               for k in labels}
     first = ev["configs"][labels[0]]
-    sources = sorted({str(cfgs[k]["data"]["source"]) for k in labels})
+    sources = sorted({_source_name(cfgs[k]["data"]) for k in labels})
     trained_on = sorted({str(Path(cfgs[k]["data"]["root"]).resolve()) for k in labels
                          if cfgs[k]["data"].get("root")})
     absent = first["absent_classes"] or []
@@ -484,6 +484,16 @@ def _kitti_markdown(summary: dict, n_cls: int) -> list[str]:
         lines += ["", "Not evaluated yet (run the sweep without --summary-only): "
                   + ", ".join(ev["missing"]) + "."]
     return [*lines, ""]
+
+
+def _source_name(data: dict) -> str:
+    """A run's training data in words: its source, and the mixed-in roots with their share."""
+    mix = data.get("mix")
+    if not mix:
+        return str(data["source"])
+    tags = " + ".join(r["tag"] for r in mix["roots"])
+    share = f", {mix['share']:.2f} of each batch" if mix.get("share") else ""
+    return f"{data['source']} + {tags}{share}"
 
 
 def _table_head(title: str, columns: Sequence[str]) -> list[str]:
