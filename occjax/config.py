@@ -14,10 +14,13 @@ field takes ``3``). Unknown keys are errors naming the key and the valid keys be
 from __future__ import annotations
 
 import ast
+import dataclasses
+import importlib.machinery
 import importlib.util
 import json
 import math
 import os
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -67,6 +70,8 @@ def _config_path(name: str, configs_dir: Path) -> Path:
         path = Path(name)
         if not path.is_file():
             raise ConfigError(f"config file {path} not found")
+        if path.suffix != ".py":
+            raise ConfigError(f"config file {path} is not a Python file (.py) with get_config()")
         return path
     path = configs_dir / f"{name}.py"
     if name in _NOT_CONFIGS or not path.is_file():
@@ -75,20 +80,45 @@ def _config_path(name: str, configs_dir: Path) -> Path:
     return path
 
 
-def _load_module(path: Path):
-    # Configs import their shared base as `from configs import common` or `import common`; the
-    # folder above configs/ and configs/ itself are therefore importable while loading.
-    import sys
+def _register_configs_package() -> None:
+    """Makes ``from configs import common`` find the project's ``configs/`` folder, through
+    ``sys.modules`` only: ``sys.path`` is left as it is, so loading a config file never lets
+    modules beside it (a ``matplotlib.py`` there) shadow installed ones."""
+    existing = sys.modules.get("configs")
+    if existing is not None and str(CONFIGS_DIR) in list(getattr(existing, "__path__", [])):
+        return
+    spec = importlib.machinery.ModuleSpec("configs", None, is_package=True)
+    spec.submodule_search_locations = [str(CONFIGS_DIR)]
+    sys.modules["configs"] = importlib.util.module_from_spec(spec)
 
-    for folder in (str(path.parent.parent), str(path.parent)):
-        if folder not in sys.path:
-            sys.path.insert(0, folder)
+
+def _load_module(path: Path):
+    """The config file at ``path`` as a module (not added to ``sys.modules``); ConfigError
+    naming the file (and line) when it cannot be run."""
+    _register_configs_package()
     spec = importlib.util.spec_from_file_location(f"occjax_config_{path.stem}", path)
+    if spec is None or spec.loader is None:
+        raise ConfigError(f"config file {path} cannot be loaded as a Python module")
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    try:
+        spec.loader.exec_module(module)
+    except SyntaxError as err:
+        raise ConfigError(f"{path}:{err.lineno}: syntax error: {err.msg}") from None
+    except Exception as err:  # any error of the user's file: named, not a traceback
+        raise ConfigError(f"{path}:{_error_line(err, path)} could not be run: "
+                          f"{type(err).__name__}: {err}") from err
     if not hasattr(module, "get_config"):
         raise ConfigError(f"{path} has no get_config(arg) function")
     return module
+
+
+def _error_line(err: BaseException, path: Path) -> str:
+    """The line of ``path`` where ``err`` was raised ('?' when not in that file)."""
+    import traceback
+
+    lines = [f.lineno for f in traceback.extract_tb(err.__traceback__)
+             if Path(f.filename) == path]
+    return str(lines[-1]) if lines else "?"
 
 
 def load_config(
@@ -106,8 +136,9 @@ def load_config(
     module = _load_module(path)
     try:
         config = module.get_config(arg) if arg else module.get_config()
-    except (ValueError, KeyError) as err:
-        raise ConfigError(f"{path}: get_config({arg!r}) failed: {err}") from err
+    except Exception as err:  # the user's code: named, not a traceback
+        raise ConfigError(f"{path}:{_error_line(err, path)}: get_config({arg!r}) failed: "
+                          f"{type(err).__name__}: {err}") from err
     if not isinstance(config, ml_collections.ConfigDict):
         raise ConfigError(f"{path}: get_config must return an ml_collections.ConfigDict")
     with config.unlocked():
@@ -174,6 +205,48 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str])
             raise ConfigError(f"override {item!r}: {err}") from err
 
 
+def dataclass_from(cls, values: Any, where: str):
+    """A settings dataclass ``cls`` from a config section's dict (lists become tuples, nested
+    dataclass fields are built the same way); ConfigError naming ``where.key`` for an unknown
+    field or a value its ``__post_init__`` rejects (with the value and what is allowed)."""
+    if isinstance(values, ml_collections.ConfigDict):
+        values = values.to_dict()
+    if not isinstance(values, dict):
+        raise ConfigError(f"{where}={values!r}: must be a section of {cls.__name__} fields")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(fields))
+    if unknown:
+        raise ConfigError(f"{where} has keys {', '.join(unknown)} that {cls.__name__} does not "
+                          f"have; keys there: {', '.join(sorted(fields))}")
+    kwargs = {}
+    for name, value in values.items():
+        nested = _dataclass_type(cls, fields[name])
+        is_section = isinstance(value, (dict, ml_collections.ConfigDict))
+        kwargs[name] = (dataclass_from(nested, value, f"{where}.{name}")
+                        if nested is not None and is_section else _tuples(value))
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as err:
+        # the dataclass names its field as Class.field: say where it is in the config instead
+        message = str(err).replace(f"{cls.__name__}.", f"{where}.")
+        raise ConfigError(message if f"{where}." in message else f"{where}: {message}") from None
+
+
+def _tuples(value: Any) -> Any:
+    return tuple(_tuples(v) for v in value) if isinstance(value, (list, tuple)) else value
+
+
+def _dataclass_type(cls, field) -> type | None:
+    """The dataclass type of a field of ``cls`` (None when it is not one)."""
+    default = field.default
+    if dataclasses.is_dataclass(default) and not isinstance(default, type):
+        return type(default)
+    factory = field.default_factory
+    if factory is not dataclasses.MISSING and dataclasses.is_dataclass(factory):
+        return factory
+    return None
+
+
 def to_json_dict(config: ml_collections.ConfigDict) -> dict[str, Any]:
     """The config as a plain JSON-serialisable dict (tuples become lists)."""
     return json.loads(config.to_json_best_effort(sort_keys=True))
@@ -181,7 +254,9 @@ def to_json_dict(config: ml_collections.ConfigDict) -> dict[str, Any]:
 
 def from_json_dict(data: dict[str, Any]) -> ml_collections.ConfigDict:
     """Inverse of :func:`to_json_dict` (lists stay lists; consumers accept either); a legacy
-    config gets its ``input`` (:func:`upgrade_legacy`)."""
+    config gets its ``input`` (:func:`upgrade_legacy`). A run's ``config.json`` also pins its
+    data (``data_pin``, see ``occjax.workdir``): that is not part of the config."""
+    data = {k: v for k, v in data.items() if k != "data_pin"}
     return ml_collections.ConfigDict(upgrade_legacy(data))
 
 
@@ -291,11 +366,14 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         raise ConfigError(f"model.name={name!r}: must be one of {', '.join(MODELS)}")
     if isinstance(_lookup(config, "model"), ml_collections.ConfigDict):
         # one of occjax.models.MATMUL_DTYPES, and 'float32' for a model without the option
-        check_matmul_dtype_field(config.model)
+        try:
+            check_matmul_dtype_field(config.model)
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
     for key, allowed in CHOICES:
         value = _lookup(config, key)
         if value is not _MISSING and value not in allowed:
-            raise ConfigError(f"{key}={value!r}: must be one of {', '.join(allowed)}")
+            raise ConfigError(f"{key}={value!r}: must be one of {', '.join(map(str, allowed))}")
     for key, kind, low, high in RANGES:
         value = _lookup(config, key)
         if value is _MISSING:
@@ -313,3 +391,12 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         lo, hi = _lookup(config, lo_key), _lookup(config, hi_key)
         if lo is not _MISSING and hi is not _MISSING and lo > hi:
             raise ConfigError(f"{lo_key}={lo!r} exceeds {hi_key}={hi!r}")
+    classes = _lookup(config, "data.num_classes")
+    if _lookup(config, "data.source") is not _MISSING and classes not in (5, 7):
+        # occjax.data.classes: the paper's 7 KITTI classes, or 5 with Car, Van, Truck merged
+        raise ConfigError(f"data.num_classes={classes!r}: must be one of 5, 7 (the KITTI and "
+                          "synthetic data's class sets)")
+    if all(_lookup(config, k) is not _MISSING for k in ("ground", "occlusion", "sampling")):
+        from occjax import settings  # the settings dataclasses' own checks, ground.* included
+
+        settings.from_config(config)

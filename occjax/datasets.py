@@ -14,6 +14,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -23,11 +25,9 @@ import numpy as np
 
 from occjax import input_pipeline, preprocess
 from occjax.data.dataset import find_kitti_root, list_frames
-from occjax.data.splits import read_split_file, split_frames
-from occjax.frame import FrameSettings
-from occjax.ground import GroundConfig
-from occjax.occlusion import OcclusionConfig
+from occjax.data.splits import read_split_files, split_frames, unused_split_files
 from occjax.parallel import TrainShards, barrier_after, local_shards, num_data_shards
+from occjax.settings import frame_settings, scene_settings
 
 SPLITS = ("train", "val", "test")
 
@@ -72,7 +72,7 @@ def resolve_data(
     from occjax import synthetic
 
     syn = data_config.synthetic
-    scene = synthetic.SceneConfig.from_dict(syn.scene.to_dict())
+    scene = scene_settings(data_config)
     key = settings_key(
         {
             "generator_version": synthetic.GENERATOR_VERSION,
@@ -109,13 +109,15 @@ def make_splits(root: Path, data_config: ml_collections.ConfigDict) -> dict[str,
     sets = Path(root) / "ImageSets"
     seed = int(data_config.split_seed)
     if all((sets / f"{n}.txt").is_file() for n in SPLITS):
-        splits = {n: read_split_file(sets / f"{n}.txt") for n in SPLITS}
+        splits = read_split_files(sets, SPLITS, list_frames(root))
     elif (sets / "train.txt").is_file() and (sets / "val.txt").is_file():
-        train, val = split_frames(
-            read_split_file(sets / "train.txt"), data_config.val_fraction, seed
-        )
-        splits = {"train": train, "val": val, "test": read_split_file(sets / "val.txt")}
+        files = read_split_files(sets, ("train", "val"), list_frames(root))
+        train, val = split_frames(files["train"], data_config.val_fraction, seed)
+        splits = {"train": train, "val": val, "test": files["val"]}
     else:
+        note = unused_split_files(sets)
+        if note:
+            print(note, file=sys.stderr, flush=True)
         rest, test = split_frames(list_frames(root), data_config.test_fraction, seed)
         train, val = split_frames(rest, data_config.val_fraction, seed + 1)
         splits = {"train": train, "val": val, "test": test}
@@ -134,27 +136,6 @@ def make_splits(root: Path, data_config: ml_collections.ConfigDict) -> dict[str,
                     f"split, e.g. {both[0]}"
                 )
     return splits
-
-
-def _dataclass_from(cls, values: dict, where: str):
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ValueError(f"config.{where} has fields {unknown} that {cls.__name__} does not have")
-    tuplify = lambda v: tuple(tuplify(x) for x in v) if isinstance(v, (list, tuple)) else v  # noqa: E731
-    return cls(**{k: tuplify(v) for k, v in values.items()})
-
-
-def frame_settings(config: ml_collections.ConfigDict) -> FrameSettings:
-    """FrameSettings from an experiment config (sections ground, occlusion, sampling)."""
-    return FrameSettings(
-        ground=_dataclass_from(GroundConfig, config.ground.to_dict(), "ground"),
-        ground_method=str(config.ground_method),
-        occlusion=_dataclass_from(OcclusionConfig, config.occlusion.to_dict(), "occlusion"),
-        num_points=int(config.sampling.num_points),
-        occluded_fraction=float(config.sampling.occluded_fraction),
-        seed=int(config.sampling.seed),
-    )
 
 
 def overflow_note(arrays: dict[str, np.ndarray], name: str) -> tuple[dict, str | None]:
@@ -176,6 +157,7 @@ def prepare_datasets(
     progress: bool = True,
     splits_to_load: tuple[str, ...] = SPLITS,
     num_shards: int | None = None,
+    check_data: Callable[[dict], None] | None = None,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """Finds or generates the data, splits it and preprocesses every split (cached).
 
@@ -184,7 +166,9 @@ def prepare_datasets(
     ``num_shards`` S > 1 (default :func:`num_data_shards`) or several processes, 'train' is a
     :class:`TrainShards` of this process's shards only (see the module docstring); 'val' and
     'test' are whole on every process. Only process 0 prints; every process writes its own
-    frames into the shared preprocessing cache (atomically).
+    frames into the shared preprocessing cache (atomically). ``check_data`` is called with
+    {source, root, frame_list (a fingerprint of every split's frame ids)} before any
+    preprocessing; its error is raised in every process.
     """
     count, index = jax.process_count(), jax.process_index()
     log = print if progress and index == 0 else (lambda *a, **k: None)
@@ -198,6 +182,7 @@ def prepare_datasets(
         info = resolve_data(config.data, progress=False, generate=False)
     log(f"data: {info.source} at {info.root} ({info.how})")
     splits = make_splits(info.root, config.data)
+    data_id = {"source": info.source, "root": str(info.root), "frame_list": settings_key(splits)}
     settings = frame_settings(config)
     mode = input_pipeline.input_mode(config.input)
     cache_dir = Path(config.data.cache_dir) / "preprocessed"
@@ -227,6 +212,8 @@ def prepare_datasets(
     # 1. this process's training shards; its share of the other splits' frames (into the cache);
     # an error in one process's share is raised in every process at the barrier
     with barrier_after("occjax.datasets.preprocess"):
+        if check_data is not None:
+            check_data(data_id)
         for name in splits_to_load:
             if name == "train" and sharded_train:
                 mine = local_shards(shards)
@@ -259,6 +246,7 @@ def prepare_datasets(
         "root": str(info.root),
         "how": info.how,
         "frames": {k: len(v) for k, v in splits.items()},
+        "frame_list": data_id["frame_list"],
         "preprocess_cache": cache,
         "occlusion_overflow": overflow_record,
         "data_shards": shards,

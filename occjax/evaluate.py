@@ -43,7 +43,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import sys
 from collections.abc import Sequence
 from contextlib import closing
 from pathlib import Path
@@ -52,7 +51,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from occjax import metrics, predict, preprocess
+from occjax import cli, metrics, predict, preprocess
 from occjax.data.classes import IGNORED, class_index
 from occjax.data.dataset import list_frames
 from occjax.data.kitti import (
@@ -63,6 +62,7 @@ from occjax.data.kitti import (
     write_labels,
 )
 from occjax.datasets import frame_settings
+from occjax.files import check_writable_folder
 from occjax.frame import process_frame
 
 # Bumped when the evaluation's results change for the same run and data (the sweep's cache).
@@ -377,6 +377,7 @@ def plot_summary(summary: dict[str, Any], out_dir, title: str) -> list[Path]:
     ]
 
 
+@cli.entry_point
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m occjax.evaluate", description=__doc__.split("\n")[0],
@@ -410,29 +411,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--frames takes frame numbers, got {' '.join(args.frames)}")
     if args.cache is not None and args.labels is not None:
         parser.error("--cache holds the frames' own labels only; leave it out with --labels")
-    try:
-        # the folder first (cheap), then the model
-        ids = _frame_ids(args.root, args.split, frames, args.labels)
-        if args.write_labels is not None:
-            check_output_folder(args.write_labels, args.root, args.split, args.labels)
-        trained = predict.load_trained(args.workdir)
-        from occjax import train
+    # the folder first (cheap), then the model
+    ids = _frame_ids(args.root, args.split, frames, args.labels)
+    for folder in (args.write_labels, args.plot):
+        if folder is not None:
+            check_writable_folder(folder)
+    if args.write_labels is not None:
+        check_output_folder(args.write_labels, args.root, args.split, args.labels)
+    trained = predict.load_trained(args.workdir)
+    from occjax import train
 
-        train.enable_compile_cache(trained.config)
-        rows, summary = evaluate_folder(trained, args.root, ids, args.split, args.labels,
-                                        args.batch_size, cache_dir=args.cache,
-                                        progress=not args.json)
-        summary["workdir"] = str(args.workdir)
-        if args.write_labels is not None:
-            write_predicted_labels(args.write_labels, args.root, args.split, ids, rows,
-                                   args.labels)
-        if args.plot is not None:
-            title = (f"{summary['config'] or 'run'} on {Path(args.root).name}/{args.split} "
-                     f"({summary['objects']} objects)")
-            plot_summary(summary, args.plot, title)
-    except (OSError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    train.enable_compile_cache(trained.config)
+    rows, summary = evaluate_folder(trained, args.root, ids, args.split, args.labels,
+                                    args.batch_size, cache_dir=args.cache,
+                                    progress=not args.json)
+    summary["workdir"] = str(args.workdir)
+    if args.write_labels is not None:
+        write_predicted_labels(args.write_labels, args.root, args.split, ids, rows,
+                               args.labels)
+    if args.plot is not None:
+        title = (f"{summary['config'] or 'run'} on {Path(args.root).name}/{args.split} "
+                 f"({summary['objects']} objects)")
+        plot_summary(summary, args.plot, title)
     if args.json:
         for r in rows:
             print(json.dumps(metrics.nan_to_none(r)))
@@ -443,4 +443,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run(main)

@@ -52,3 +52,18 @@ def append_json_line(path: str | os.PathLike, obj: Any) -> None:
         f.write(json.dumps(obj, sort_keys=True) + "\n")
         f.flush()
         os.fsync(f.fileno())
+
+
+def check_writable_folder(folder: str | os.PathLike) -> Path:
+    """Makes ``folder`` (and its parents) if needed and checks a file can be created in it,
+    before any long work whose output goes there; OSError naming the folder otherwise."""
+    path = Path(folder)
+    path.mkdir(parents=True, exist_ok=True)
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".occjax-write-check.", dir=path)
+    except OSError as err:
+        raise OSError(err.errno, f"cannot write into this folder ({err.strerror})",
+                      str(path)) from None
+    os.close(fd)
+    os.unlink(probe)
+    return path

@@ -26,8 +26,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from occjax import cli
 from occjax.data.dataset import frame_objects, list_frames
-from occjax.data.kitti import KittiFormatError, load_frame
+from occjax.data.kitti import load_frame
 from occjax.frame import FrameSettings, frame_key, occlude_frame
 from occjax.ground import ground_height
 from occjax.occlusion import OccludedObject
@@ -184,6 +185,7 @@ def iter_records(root, frames: Sequence[str], split: str, plot_dir: Path | None,
             yield rec
 
 
+@cli.entry_point
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m occjax.inspect",
                                      description=__doc__.split("\n")[0])
@@ -199,25 +201,21 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "(default %(default)s; 0: the paper's literal split)")
     args = parser.parse_args(argv)
     try:
+        frames = [f"{int(f):06d}" for f in args.frames] if args.frames else None
+    except ValueError:
+        parser.error(f"--frames takes frame numbers, got {' '.join(args.frames)}")
+    try:
         occlusion = dataclasses.replace(DEFAULT_SETTINGS.occlusion, self_margin=args.self_margin)
-        settings = dataclasses.replace(DEFAULT_SETTINGS, occlusion=occlusion,
-                                       ground_method=args.ground)
-        frames = ([f"{int(f):06d}" for f in args.frames] if args.frames
-                  else list(list_frames(args.root, args.split)))
     except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        parser.error(f"--self-margin: {err}")
+    settings = dataclasses.replace(DEFAULT_SETTINGS, occlusion=occlusion,
+                                   ground_method=args.ground)
+    frames = frames or list(list_frames(args.root, args.split))
     if not frames:
-        print(f"error: no frames under {Path(args.root) / args.split / 'velodyne'}",
-              file=sys.stderr)
-        return 1
+        raise FileNotFoundError(f"no frames under {Path(args.root) / args.split / 'velodyne'}")
     if args.plot is not None:
         args.plot.mkdir(parents=True, exist_ok=True)
-    try:
-        return _print_records(args, frames, settings)
-    except (KittiFormatError, OSError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    return _print_records(args, frames, settings)
 
 
 def _print_records(args, frames: Sequence[str], settings: FrameSettings) -> int:
@@ -240,4 +238,4 @@ def _print_records(args, frames: Sequence[str], settings: FrameSettings) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run(main)

@@ -302,6 +302,32 @@ def label_counts(shards: TrainShards, num_classes: int) -> np.ndarray:
     return global_sum(local)
 
 
+def check_batch_size(sizes: Sequence[int], batch_size: int) -> None:
+    """ValueError unless every global batch of ``batch_size`` can be drawn from data shards of
+    ``sizes`` training objects (each shard gives ``batch_size / len(sizes)`` rows); the checks
+    :func:`sharded_train_batches` makes, before any work."""
+    count = len(sizes)
+    if batch_size % count:
+        raise ValueError(
+            f"train.batch_size={batch_size} does not split into {count} data shards"
+        )
+    if count == 1:
+        if sizes[0] < batch_size:
+            raise ValueError(
+                f"train set has {sizes[0]} objects, fewer than train.batch_size={batch_size}; "
+                "lower the batch size or use more frames"
+            )
+        return
+    per_shard = batch_size // count
+    smallest = int(np.argmin(sizes))
+    if sizes[smallest] < per_shard:
+        raise ValueError(
+            f"data shard {smallest} has {sizes[smallest]} training objects, fewer than "
+            f"train.batch_size / {count} shards = {per_shard}; lower the batch size or the "
+            "number of shards, or use more frames"
+        )
+
+
 def sharded_train_batches(
     shards: TrainShards,
     batch_size: int,

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -22,8 +21,8 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
+from occjax import cli, input_pipeline, metrics, train
 from occjax import config as config_lib
-from occjax import input_pipeline, metrics, train
 from occjax.checkpoints import Checkpoints
 from occjax.data.kitti import Frame, load_frame, read_labels
 from occjax.datasets import frame_settings
@@ -160,6 +159,7 @@ def format_predictions(rows: list[dict[str, Any]], frame_id: str) -> str:
     return "\n".join(lines)
 
 
+@cli.entry_point
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m occjax.predict",
                                      description=__doc__.split("\n")[0])
@@ -172,14 +172,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         frame_id = f"{int(args.frame_id):06d}"
-        rows = predict_frame(args.workdir, args.root, frame_id, split=args.split,
-                             labels_file=args.labels)
-    except (OSError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    except ValueError:
+        parser.error(f"frame_id takes a frame number, got {args.frame_id!r}")
+    rows = predict_frame(args.workdir, args.root, frame_id, split=args.split,
+                         labels_file=args.labels)
     print(format_predictions(rows, frame_id))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run(main)

@@ -46,12 +46,14 @@ import dataclasses
 import hashlib
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from occjax import cli as cli_lib
 from occjax.files import atomic_write_json
 from occjax.sweep_summary import fmt_accuracy, summarise
 
@@ -74,12 +76,28 @@ class Run:
 
     @property
     def finished(self) -> bool:
-        return (self.workdir / "results.json").is_file()
+        """The run has a complete results.json (a damaged one, e.g. cut short or ``{}``, does
+        not count: the run is trained again, which resumes from its checkpoints and rewrites
+        it)."""
+        return results_problem(self.workdir / "results.json") is None
 
     @property
     def label(self) -> str:
         """The run's group (seeds apart): ``<config>`` or ``<model>/<config>``."""
         return self.config if self.model is None else f"{self.model}/{self.config}"
+
+
+def results_problem(path: Path) -> str | None:
+    """Why ``path`` is not a finished run's results.json (None when it is one)."""
+    if not path.is_file():
+        return "missing"
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        return f"unreadable ({err})"
+    if not isinstance(data, dict) or not isinstance(data.get("test"), dict):
+        return "no test results in it"
+    return None
 
 
 def plan_runs(root: Path, configs: Sequence[str], seeds: Sequence[int],
@@ -160,10 +178,40 @@ def _command(run: Run, preset: str, overrides: Sequence[str]) -> list[str]:
 def execute(runs: Sequence[Run], preset: str, overrides: Sequence[str], jobs: int) -> list[Run]:
     """Runs the unfinished runs, ``jobs`` at a time; returns the runs that failed."""
     pending = [r for r in runs if not r.finished]
+    for run in pending:
+        problem = results_problem(run.workdir / "results.json")
+        if problem != "missing":
+            print(f"[sweep] {run.workdir / 'results.json'} is damaged ({problem}): running "
+                  f"{run.label} seed {run.seed} again (it resumes from its checkpoints)",
+                  file=sys.stderr, flush=True)
     groups = _core_groups(max(1, min(jobs, len(pending) or 1)))
     free = list(range(len(groups)))
     active: list[tuple[subprocess.Popen, Run, int, object]] = []
     failed: list[Run] = []
+    try:
+        _run_pending(pending, active, failed, groups, free, preset, overrides)
+    finally:  # interrupted (Ctrl-C, SIGTERM) or failed: the training children stop too
+        _stop_children(active)
+    return failed
+
+
+def _stop_children(active: list) -> None:
+    """Interrupts the running training processes (each keeps its finished epochs), waits for
+    them (then kills those that do not end within a minute)."""
+    for proc, _, _, _ in active:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+    for proc, _, _, log in active:
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        log.close()
+    active.clear()
+
+
+def _run_pending(pending, active, failed, groups, free, preset, overrides) -> None:
     while pending or active:
         while pending and free:
             run, slot = pending.pop(0), free.pop(0)
@@ -199,7 +247,6 @@ def execute(runs: Sequence[Run], preset: str, overrides: Sequence[str], jobs: in
             print(f"[sweep] {status}: {run.label} seed {run.seed}", flush=True)
             if status != "done":
                 failed.append(run)
-    return failed
 
 
 # ----------------------------------------------------------------------- real-KITTI evaluation
@@ -364,6 +411,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The sweep; errors and interrupts as ``occjax.cli`` says (:func:`cli`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     configs, models = _axes(args, parser)
@@ -399,20 +447,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             flush=True,
         )
         if todo:
-            try:
-                prepare_data(todo, args.preset, args.overrides)
-            except (OSError, ValueError) as err:
-                print(f"error: {err}", file=sys.stderr)
-                return 1
+            prepare_data(todo, args.preset, args.overrides)
             t0 = time.perf_counter()
             failed = execute(runs, args.preset, args.overrides, args.jobs)
             print(f"[sweep] runs took {time.perf_counter() - t0:.0f} s", flush=True)
         if eval_root is not None:
-            try:
-                eval_failed = evaluate_runs(runs, eval_root)
-            except (OSError, ValueError) as err:
-                print(f"error: {err}", file=sys.stderr)
-                return 1
+            eval_failed = evaluate_runs(runs, eval_root)
     summarise(root, runs, eval_root)
     print(f"[sweep] summary: {root}/summary.md", flush=True)
     if failed or eval_failed:
@@ -426,15 +466,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+@cli_lib.entry_point
 def cli(argv: Sequence[str] | None = None) -> int:
-    """``main`` with the errors a user can cause (bad config, missing or malformed data) printed
-    as ``error: ...`` (exit 1) instead of a traceback."""
+    """``main`` with the errors a user can cause printed as one ``error: ...`` line (exit 1; 2
+    for a bad config) instead of a traceback; SIGTERM and Ctrl-C stop the training children
+    too and exit 130 (``occjax.cli``)."""
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         return main(argv)
-    except (OSError, ValueError) as err:  # ConfigError, KittiFormatError are ValueErrors
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":
-    sys.exit(cli())
+    cli_lib.run(cli)

@@ -5,14 +5,18 @@
 
 What :func:`train_and_evaluate` does, in order:
 
-1. workdir: takes its lock (a second run on the same workdir stops with an error), writes
-   ``config.json`` (a rerun with a different config stops with an error; only ``train.epochs``
-   may change, to extend a run).
+1. workdir: takes its lock (a second run on the same workdir stops with an error); a rerun
+   with a different config than the workdir's ``config.json`` stops with an error (only
+   ``train.epochs`` may change, to extend a run).
 2. data: ``occjax.datasets.prepare_datasets`` (find or generate, split by frames, preprocess
-   with the cache of ``occjax.preprocess``, model inputs for ``config.input``).
+   with the cache of ``occjax.preprocess``, model inputs for ``config.input``). A rerun whose
+   data resolves to another root or frame list than the one ``config.json`` pins stops with an
+   error before preprocessing. The batch size is checked against the training objects.
 3. model (``occjax.models``, by ``model.name``), optimiser (Adam, step-decayed learning rate),
    train state, device mesh, jitted steps.
-4. checkpoints (``occjax.checkpoints``): the latest epoch is restored and the run continues
+4. every check has passed: ``config.json`` (the config and its data pin) is written; nothing
+   of the run is written before (a start that fails its checks leaves no trace).
+   Checkpoints (``occjax.checkpoints``): the latest epoch is restored and the run continues
    after it with the same data order and PRNG stream, so an interrupted and resumed run equals
    an uninterrupted one. Lines of ``metrics.jsonl`` past the restored epoch are dropped first.
 5. epochs: train (a non-finite loss raises FloatingPointError naming the step), validate,
@@ -49,13 +53,16 @@ import optax
 from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from occjax import cli, input_pipeline, metrics
 from occjax import config as config_lib
-from occjax import input_pipeline, metrics
+from occjax import settings as settings_lib
 from occjax.checkpoints import Checkpoints, TrainState
 from occjax.files import append_json_line, atomic_write_bytes, atomic_write_json
 from occjax.models import feature_transform_regularizer, make_model
 from occjax.parallel import (
     TrainShards,
+    barrier_after,
+    check_batch_size,
     init_distributed,
     label_counts,
     make_mesh,
@@ -67,7 +74,14 @@ from occjax.parallel import (
     sharded_train_batches,
     train_shards,
 )
-from occjax.workdir import WorkdirLock, check_workdir_config, read_metrics
+from occjax.workdir import (
+    WorkdirLock,
+    check_data_pin,
+    check_workdir_config,
+    data_pin,
+    read_metrics,
+    write_run_config,
+)
 from occjax.xla_cpu import jit
 
 # ------------------------------------------------------------------------------- model and state
@@ -376,30 +390,59 @@ def train_and_evaluate(
     interruption would (no test evaluation; returns {}), for resume tests.
     """
     workdir = Path(workdir)
+    config_lib.validate_config(config)  # a bad config writes nothing, not even the workdir
     init_distributed(config)
+    created = not workdir.exists()
     workdir.mkdir(parents=True, exist_ok=True)
     lock = WorkdirLock(workdir) if jax.process_index() == 0 else None
     try:
         return _train_and_evaluate(config, workdir, datasets, stop_after_epoch, progress)
+    except BaseException:
+        if created and lock is not None and _only_lock(workdir):
+            lock.release()
+            lock = None
+            _remove_empty_workdir(workdir)  # a start that failed its checks leaves nothing
+        raise
     finally:
         if lock is not None:
             lock.release()
 
 
+def _only_lock(workdir: Path) -> bool:
+    return sorted(p.name for p in workdir.iterdir()) == [".lock"]
+
+
+def _remove_empty_workdir(workdir: Path) -> None:
+    try:
+        (workdir / ".lock").unlink()
+        workdir.rmdir()
+    except OSError:
+        pass  # another run took it meanwhile: leave it
+
+
 def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progress):
     log = print if progress else (lambda *a, **k: None)
 
-    # --- 1. workdir and config ------------------------------------------------------------
-    config_lib.validate_config(config)
+    # --- 1. the config must match the run already in the workdir (nothing is written yet) ------
     main_process = jax.process_index() == 0  # only process 0 writes logs, results and figures
     if not main_process:
         log = lambda *a, **k: None  # noqa: E731
     config_json = config_lib.to_json_dict(config)
-    check_workdir_config(workdir, config_json)
-    if main_process:
-        atomic_write_json(workdir / "config.json", config_json)
+    # process 0 alone checks (and later writes) the run's config; its error stops them all
+    with barrier_after("occjax.train.workdir_config"):
+        if main_process:
+            check_workdir_config(workdir, config_json)
+            if datasets is None:  # the data's root, before generating or preprocessing any
+                from occjax.datasets import resolve_data
+
+                info = resolve_data(config.data, progress=False, generate=False)
+                check_data_pin(workdir, {"source": info.source, "root": str(info.root)})
     num_classes = int(config.data.num_classes)
     names = metrics.run_class_names(num_classes)
+
+    def check_data(pin: dict) -> None:  # before preprocessing: the rerun finds the run's data
+        if main_process:
+            check_data_pin(workdir, data_pin(pin))
 
     # --- 2. data and preprocessing -----------------------------------------------------------
     t_data = time.perf_counter()
@@ -408,7 +451,8 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
         from occjax.datasets import prepare_datasets
 
         datasets, data_record = prepare_datasets(
-            config, progress=progress and main_process, num_shards=num_shards
+            config, progress=progress and main_process, num_shards=num_shards,
+            check_data=check_data,
         )
     else:
         data_record = {
@@ -417,9 +461,11 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
             "how": "datasets argument",
             "frames": {},
         }
+        check_data(data_record)
     data_seconds = time.perf_counter() - t_data
     train_data = train_shards(datasets["train"], num_shards)
     sizes = shard_sizes(train_data)
+    check_batch_size(sizes, int(config.train.batch_size))
     train_counts = label_counts(train_data, num_classes)
     num_objects = {}
     for name, objs in datasets.items():
@@ -447,7 +493,7 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
         make_train_step(
             model_def,
             tx,
-            augment=input_pipeline.AugmentConfig(**train_cfg.augment.to_dict()),
+            augment=settings_lib.augment_settings(config),
             regularizer_weight=float(config.model.regularizer_weight),
             weights=weights,
         ),
@@ -456,11 +502,27 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
     state = put_replicated(mesh, init_state(params, batch_stats, tx))
     rng = put_replicated(mesh, rng)
 
-    # --- 4. checkpoints: resume ----------------------------------------------------------------
+    # --- 4. every check has passed: the run's config (with its data pin), then resume ----------
+    if main_process:
+        write_run_config(workdir, config_json, data_pin(data_record))
     ckpt = Checkpoints(workdir)
     metrics_path = workdir / "metrics.jsonl"
     start_epoch, best = 1, {"epoch": 0, "val_mean_class_accuracy": -1.0}
-    restored = ckpt.restore(ckpt.latest_epoch(), state)
+    # the newest intact epoch: a damaged one (its BLAKE2b digests differ, a file unreadable)
+    # is skipped with a warning and set aside, so that the run saves that epoch again
+    restored, skipped = ckpt.restore_latest(state)
+    for why in skipped:
+        if main_process:
+            print(f"warning: skipped a damaged checkpoint: {why}", file=sys.stderr, flush=True)
+    if skipped:
+        kept = int(restored[1]["epoch"])
+        with barrier_after("occjax.train.set_aside_damaged"):
+            aside = ckpt.set_aside(kept) if main_process else None
+        if aside is not None:
+            print(f"warning: moved the damaged epochs after epoch {kept} to {aside}",
+                  file=sys.stderr, flush=True)
+        if not main_process:
+            ckpt.manager.reload()
     if restored is not None:
         state, meta = restored
         state = put_replicated(mesh, state)
@@ -522,12 +584,8 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
             if stop_after_epoch is not None and epoch >= stop_after_epoch:
                 ckpt.close()
                 return {}
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # the entry point says so (occjax.cli); every epoch is kept
         ckpt.close()
-        log(
-            f"\ninterrupted; the last finished epoch is checkpointed in {workdir}/checkpoints. "
-            "Run the same command again to resume."
-        )
         raise
 
     # --- 6. test with the best checkpoint ----------------------------------------------------
@@ -587,28 +645,21 @@ def enable_compile_cache(config) -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+@cli.entry_point
 def main(argv: Sequence[str] | None = None) -> int:
+    """The command line: exit 0 done, 1 an error, 2 a bad config, 130 interrupted
+    (``occjax.cli``)."""
     parser = config_lib.argument_parser("python -m occjax.train", __doc__.split("\n")[0])
     parser.add_argument(
         "--workdir",
         required=True,
         help="outputs and checkpoints; rerunning continues an interrupted run",
     )
-    try:
-        args, config = config_lib.parse_args(parser, argv)
-    except config_lib.ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    args, config = config_lib.parse_args(parser, argv)
     enable_compile_cache(config)
-    try:
-        train_and_evaluate(config, args.workdir)
-    except KeyboardInterrupt:
-        return 130
-    except (FloatingPointError, OSError, ImportError, ValueError, RuntimeError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    train_and_evaluate(config, args.workdir)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run(main)

@@ -153,3 +153,109 @@ def test_eval_output_does_not_depend_on_dropout(tmp_path):
     np.testing.assert_array_equal(probs[0], probs[1])
     np.testing.assert_array_equal(probs[0], probs[2])
     assert not np.allclose(probs[0], probs[0][:1])  # not a constant output
+
+
+def _two_saved_epochs(root: Path):
+    from occjax.checkpoints import TrainState
+
+    rng = np.random.default_rng(0)
+    state = TrainState(np.int32(3), {"a": rng.normal(size=4000).astype(np.float32)},
+                       {"m": np.ones(4, np.float32)},
+                       {"mu": rng.normal(size=4000).astype(np.float32)})
+    ckpt = Checkpoints(root)
+    for epoch in (1, 2):  # epoch 1 the best: both kept
+        ckpt.save(epoch, state, {"epoch": epoch, "best": {"epoch": 1},
+                                 "metrics": {"epoch": epoch, "val_mean_class_accuracy": 0.5}})
+    ckpt.close()
+    return state
+
+
+def _flip_bit(path: Path, pos: int) -> None:
+    data = bytearray(path.read_bytes())
+    data[pos] ^= 0x10
+    path.write_bytes(bytes(data))
+
+
+def test_a_flipped_bit_in_the_latest_epoch_is_detected_and_skipped(tmp_path):
+    """One flipped bit in the array data of the newest epoch: its restore raises
+    CheckpointCorrupt naming the epoch and the array; a resume takes the epoch before, says
+    which one it skipped, and setting that epoch aside lets the run save it again."""
+    from occjax.checkpoints import CheckpointCorrupt
+
+    state = _two_saved_epochs(tmp_path)
+    data = tmp_path / "checkpoints" / "2" / "state" / "ocdbt.process_0" / "d"
+    biggest = max(data.iterdir(), key=lambda p: p.stat().st_size)
+    _flip_bit(biggest, biggest.stat().st_size // 2)
+    ckpt = Checkpoints(tmp_path)
+    with pytest.raises(CheckpointCorrupt, match=r"checkpoints/2/state is damaged: 1 array\(s\)"
+                                                r" differ from the BLAKE2b digests"):
+        ckpt.restore(2, state)
+    (restored, meta), skipped = ckpt.restore_latest(state)
+    assert meta["epoch"] == 1 and len(skipped) == 1 and "checkpoints/2/state" in skipped[0]
+    np.testing.assert_array_equal(restored.params["a"], state.params["a"])
+    assert ckpt.set_aside(1) == tmp_path / "checkpoints_damaged"
+    assert ckpt.manager.all_steps() == [1] and (tmp_path / "checkpoints_damaged" / "2").is_dir()
+    ckpt.close()
+
+
+@pytest.mark.parametrize("name", ["meta/metadata", "state/_METADATA"])
+def test_damaged_checkpoint_metadata_is_named(tmp_path, name):
+    """A metadata file cut short: the error names it; a resume falls back to the epoch before;
+    every epoch damaged is an error naming them, not a fresh start."""
+    from occjax.checkpoints import CheckpointCorrupt
+
+    state = _two_saved_epochs(tmp_path)
+    for epoch in (2, 1):
+        path = tmp_path / "checkpoints" / str(epoch) / name
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+        ckpt = Checkpoints(tmp_path, read_only=True)
+        with pytest.raises(CheckpointCorrupt, match=f"{path} cannot be read"):
+            ckpt.restore(epoch, state)
+        if epoch == 2:
+            assert ckpt.restore_latest(state)[0][1]["epoch"] == 1
+        else:
+            with pytest.raises(CheckpointCorrupt, match="every saved epoch is damaged"):
+                ckpt.restore_latest(state)
+        ckpt.close()
+
+
+def test_ctrl_c_during_a_save_waits_for_the_commit(tmp_path, monkeypatch):
+    """SIGINT arriving while orbax writes an epoch: the epoch is committed whole, then the
+    KeyboardInterrupt is raised (no half-written epoch, no writer thread left behind)."""
+    state = _two_saved_epochs(tmp_path)
+    ckpt = Checkpoints(tmp_path)
+    real_save = ckpt.manager.save
+
+    def save_interrupted(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGINT)  # delivered at once to the main thread
+        time.sleep(0.05)
+        return real_save(*args, **kwargs)
+
+    monkeypatch.setattr(ckpt.manager, "save", save_interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        ckpt.save(3, state, {"epoch": 3, "best": {"epoch": 1},
+                             "metrics": {"epoch": 3, "val_mean_class_accuracy": 0.5}})
+    assert 3 in ckpt.manager.all_steps()
+    assert ckpt.restore(3, state)[1]["epoch"] == 3
+    ckpt.close()
+
+
+def test_a_full_disk_during_a_save_is_one_error_naming_the_epoch(tmp_path, monkeypatch):
+    """A write failing with EFBIG / ENOSPC inside orbax: one OSError naming the epoch's folder
+    with its errno."""
+    import errno
+
+    state = _two_saved_epochs(tmp_path)
+    ckpt = Checkpoints(tmp_path)
+
+    def full(*args, **kwargs):
+        raise ValueError("OUT_OF_RANGE: Error writing ... Failed to write 80186 bytes to file 4: "
+                         "File too large [os_error_code='27']")
+
+    monkeypatch.setattr(ckpt.manager, "save", full)
+    with pytest.raises(OSError) as info:
+        ckpt.save(3, state, {"epoch": 3, "best": {"epoch": 1},
+                             "metrics": {"epoch": 3, "val_mean_class_accuracy": 0.5}})
+    assert info.value.errno == errno.EFBIG and info.value.filename == str(
+        tmp_path / "checkpoints" / "3")
+    ckpt.close()

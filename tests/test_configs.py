@@ -162,7 +162,7 @@ def test_train_cli_exits_2_fast_on_a_bad_config(tmp_path):
 
 def test_matmul_dtype_is_pointnet_only():
     """model.matmul_dtype='bfloat16' is PointNet's; DGCNN with it is a ConfigError naming the
-    field (from validate_config and from make_model)."""
+    field from validate_config; make_model (below the config) raises a ValueError naming it."""
     import jax
 
     from occjax.models import make_model
@@ -174,7 +174,7 @@ def test_matmul_dtype_is_pointnet_only():
                                                       "model.matmul_dtype=bfloat16"])
     with pytest.raises(config_lib.ConfigError, match="model.matmul_dtype='bfloat16'.*dgcnn"):
         config_lib.validate_config(cfg)
-    with pytest.raises(config_lib.ConfigError, match="model.matmul_dtype"):
+    with pytest.raises(ValueError, match="model.matmul_dtype"):
         make_model(cfg.model, input_dim=4, num_classes=7, global_dim=0, key=jax.random.key(0))
     with pytest.raises(config_lib.ConfigError, match="model.matmul_dtype is a str"):
         config_lib.load_config("kitti7_occ", ["model.matmul_dtype=16"])

@@ -46,7 +46,9 @@ def test_testing_split_has_no_labels(kitti_root):
 
 
 def test_round_trips(tmp_path):
-    points = np.random.default_rng(0).normal(size=(100, 4)).astype(np.float32)
+    rng = np.random.default_rng(0)
+    points = np.concatenate([rng.normal(0, 10, (100, 3)), rng.uniform(0, 1, (100, 1))], 1)
+    points = points.astype(np.float32)
     write_velodyne(tmp_path / "a.bin", points)
     np.testing.assert_array_equal(read_velodyne(tmp_path / "a.bin"), points)
     labels = read_labels(
@@ -94,6 +96,55 @@ def test_velodyne_non_finite(tmp_path, bad):
     points[7, 1] = bad
     write_velodyne(tmp_path / "nan.bin", points)
     _raises(read_velodyne, tmp_path / "nan.bin", "NaN/inf", "point index 7")
+
+
+def _real_scan(kitti_root) -> np.ndarray:
+    return np.fromfile(kitti_root / "training/velodyne/000000.bin", "<f4").reshape(-1, 4)
+
+
+def test_every_real_scan_passes_the_layout_checks(kitti_root):
+    """The checks of a scan's layout accept each real scan of the sample (training, testing,
+    SemanticKITTI)."""
+    scans = sorted(kitti_root.glob("**/velodyne/*.bin"))
+    assert len(scans) >= 20
+    for path in scans:
+        assert read_velodyne(path).shape[1] == 4
+
+
+def test_float64_scan_is_named(kitti_root, tmp_path):
+    path = tmp_path / "f64.bin"
+    _real_scan(kitti_root).astype("<f8").tofile(path)
+    _raises(read_velodyne, path, "not a KITTI scan", "float64")
+
+
+@pytest.mark.parametrize("drop", [0, 1])
+def test_xyz_only_scan_is_named(kitti_root, tmp_path, drop):
+    """x, y, z float32 without reflectance: with 4k points its size is a multiple of 16 bytes
+    (read as 4 columns, scrambled), else not; both are named."""
+    xyz = _real_scan(kitti_root)[:, :3]
+    xyz = xyz[: (len(xyz) // 4) * 4 - drop]
+    path = tmp_path / "xyz.bin"
+    np.ascontiguousarray(xyz).tofile(path)
+    _raises(read_velodyne, path, "without the reflectance")
+
+
+@pytest.mark.parametrize("column, value, fragment", [
+    (3, 1.5, "reflectance outside [0, 1]"), (3, -0.1, "reflectance outside [0, 1]"),
+    (0, 2000.0, "further than 500 m"),
+])
+def test_implausible_values_are_named(tmp_path, column, value, fragment):
+    points = np.tile(np.float32([[10.0, 2.0, -1.7, 0.3]]), (50, 1))
+    points[13, column] = value
+    write_velodyne(tmp_path / "bad.bin", points)
+    _raises(read_velodyne, tmp_path / "bad.bin", fragment, "point index 13")
+
+
+def test_scan_far_above_or_below_the_sensor_is_named(tmp_path):
+    """z is not the height (e.g. columns in another order): most points far from the sensor's
+    height."""
+    points = np.tile(np.float32([[1.0, 2.0, 30.0, 0.3]]), (50, 1))
+    write_velodyne(tmp_path / "z.bin", points)
+    _raises(read_velodyne, tmp_path / "z.bin", "of the sensor's height")
 
 
 def test_missing_files(tmp_path):

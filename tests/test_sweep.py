@@ -256,4 +256,4 @@ def test_sweep_cli_reports_a_bad_config_without_traceback(tmp_path, capsys):
     code = sweep.cli(["--root", str(tmp_path), "--name", "bad", "--configs", "kitti7_occ",
                       "--seeds", "0", "--set", "train.batch_size=0"])
     err = capsys.readouterr().err
-    assert code == 1 and err.startswith("error:") and "train.batch_size=0" in err
+    assert code == 2 and err.startswith("error:") and "train.batch_size=0" in err

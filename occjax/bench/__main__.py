@@ -5,6 +5,8 @@ from __future__ import annotations
 import importlib
 import sys
 
+from occjax import cli
+
 BENCHMARKS = {
     "ground": "ground-model accuracy under labelled boxes, ground-point F1 and ms per scan",
     "occlusion": "ground + occlusion of every labelled object against the NumPy reference",
@@ -16,6 +18,7 @@ BENCHMARKS = {
 }
 
 
+@cli.entry_point
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in BENCHMARKS:
@@ -26,12 +29,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         return 0
     module = importlib.import_module(f"occjax.bench.{argv[0]}")
-    try:
-        return int(module.main(argv[1:]) or 0)
-    except (OSError, ValueError) as err:  # KittiFormatError, ConfigError are ValueErrors
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    return int(module.main(argv[1:]) or 0)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run(main)

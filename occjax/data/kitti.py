@@ -129,11 +129,64 @@ class Frame:
 # --------------------------------------------------------------------------------------- velodyne
 
 
+# What a scan of a vehicle's lidar (KITTI: a Velodyne HDL-64E, 1.73 m above the road, 120 m
+# range) satisfies, with wide margins: values of another layout (float64, or x, y, z without the
+# reflectance) read as KITTI's four float32 break one of these on almost every point.
+MAX_SCAN_RANGE_M = 500.0  # no point further from the sensor
+REFLECTANCE_RANGE = (0.0, 1.0)  # KITTI's reflectance is normalised to [0, 1]
+NEAR_SENSOR_HEIGHT_M = 10.0  # |z| within this of the sensor's height ...
+MIN_NEAR_SENSOR_SHARE = 0.5  # ... for at least this share of the points (road, cars, walls)
+
+
+def scan_problem(points: np.ndarray) -> str | None:
+    """Why ``points`` (N, 4) float32 is not a plausible KITTI scan (None when it is): NaN/inf,
+    a point beyond MAX_SCAN_RANGE_M, a reflectance outside REFLECTANCE_RANGE, or fewer than
+    MIN_NEAR_SENSOR_SHARE of the points within NEAR_SENSOR_HEIGHT_M of the sensor's height."""
+    finite = np.isfinite(points).all(axis=1)
+    if not finite.all():
+        bad = np.flatnonzero(~finite)
+        return (f"{bad.size} point(s) with NaN/inf values, first at point index {bad[0]}: "
+                f"{points[bad[0]].tolist()}")
+    xyz = points[:, :3]
+    with np.errstate(over="ignore"):  # a huge value's square is inf: beyond the range too
+        far = np.flatnonzero(np.einsum("ij,ij->i", xyz, xyz) > MAX_SCAN_RANGE_M**2)
+    if far.size:
+        return (f"{far.size} point(s) further than {MAX_SCAN_RANGE_M:g} m from the sensor, "
+                f"first at point index {far[0]}: {points[far[0]].tolist()}")
+    lo, hi = REFLECTANCE_RANGE
+    off = np.flatnonzero((points[:, 3] < lo) | (points[:, 3] > hi))
+    if off.size:
+        return (f"{off.size} point(s) with a reflectance outside [{lo:g}, {hi:g}], first at "
+                f"point index {off[0]}: {points[off[0]].tolist()}")
+    near = float(np.mean(np.abs(points[:, 2]) <= NEAR_SENSOR_HEIGHT_M))
+    if near < MIN_NEAR_SENSOR_SHARE:
+        return (f"only {near:.0%} of the points lie within {NEAR_SENSOR_HEIGHT_M:g} m of the "
+                f"sensor's height (a vehicle's lidar: at least {MIN_NEAR_SENSOR_SHARE:.0%}); is "
+                "z the third column?")
+    return None
+
+
+def _layout_hint(raw: bytes) -> str:
+    """A guess at the layout of a scan that is not KITTI's (N, 4) float32, for the error."""
+    if len(raw) % 32 == 0:
+        as_f64 = np.frombuffer(raw, dtype="<f8").reshape(-1, 4).astype(np.float32)
+        if scan_problem(as_f64) is None:
+            return "; it reads as a plausible scan of float64 values: write it as float32"
+    if len(raw) % 12 == 0:
+        xyz = np.frombuffer(raw, dtype="<f4").reshape(-1, 3)
+        with_r = np.concatenate([xyz, np.zeros((len(xyz), 1), np.float32)], axis=1)
+        if scan_problem(with_r) is None:
+            return ("; it reads as a plausible scan of x, y, z float32 without the reflectance "
+                    "column: write x, y, z, reflectance")
+    return ""
+
+
 def read_velodyne(path: str | os.PathLike) -> np.ndarray:
     """Reads a ``velodyne/*.bin`` scan as an (N, 4) float32 array (x, y, z in m, reflectance).
 
     Raises KittiFormatError for a missing file, a size that is not a multiple of 16 bytes, an
-    empty scan, or a non-finite value (naming the first bad point).
+    empty scan, or values no KITTI scan has (:func:`scan_problem`: NaN/inf, out of range,
+    reflectance outside [0, 1]; a scan of float64 values or of x, y, z only is named as such).
     """
     path = Path(path)
     if not path.is_file():
@@ -141,19 +194,17 @@ def read_velodyne(path: str | os.PathLike) -> np.ndarray:
     raw = path.read_bytes()
     if len(raw) % 16:
         raise KittiFormatError(
-            path, f"size {len(raw)} bytes is not a multiple of 16 (4 float32 per point)"
+            path,
+            f"size {len(raw)} bytes is not a multiple of 16 (4 float32 per point)"
+            + _layout_hint(raw),
         )
     if not raw:
         raise KittiFormatError(path, "empty scan (0 points)")
     points = np.frombuffer(raw, dtype="<f4").reshape(-1, 4).astype(np.float32)
-    finite = np.isfinite(points).all(axis=1)
-    if not finite.all():
-        bad = np.flatnonzero(~finite)
-        raise KittiFormatError(
-            path,
-            f"{bad.size} point(s) with NaN/inf values, first at point index {bad[0]}: "
-            f"{points[bad[0]].tolist()}",
-        )
+    problem = scan_problem(points)
+    if problem is not None:
+        raise KittiFormatError(path, f"not a KITTI scan (x, y, z, reflectance float32): "
+                                     f"{problem}{_layout_hint(raw)}")
     return points
 
 

@@ -62,6 +62,37 @@ def read_split_file(path: str | os.PathLike) -> tuple[str, ...]:
     return tuple(ids)
 
 
+def read_split_files(sets: str | os.PathLike, names: Sequence[str],
+                     available: Sequence[str]) -> dict[str, tuple[str, ...]]:
+    """``{name: ids}`` of ``sets/<name>.txt`` for each name; KittiFormatError naming the file
+    and line of a frame that is not among ``available`` (the frames with a scan)."""
+    have = set(available)
+    out = {}
+    for name in names:
+        path = Path(sets) / f"{name}.txt"
+        ids = read_split_file(path)
+        missing = [i for i in ids if i not in have]
+        if missing:
+            line = next(n for n, t in enumerate(path.read_text().splitlines(), start=1)
+                        if t.strip().isdigit() and f"{int(t.strip()):06d}" == missing[0])
+            raise KittiFormatError(path, f"{len(missing)} listed frame(s) have no velodyne scan, "
+                                   f"first {missing[0]}", line=line)
+        out[name] = ids
+    return out
+
+
+def unused_split_files(sets: str | os.PathLike) -> str | None:
+    """A warning when ``sets`` holds split files that are not used: ``train.txt`` without
+    ``val.txt`` (or ``test.txt`` without both), which the splits then ignore."""
+    sets = Path(sets)
+    present = [n for n in ("train", "val", "test") if (sets / f"{n}.txt").is_file()]
+    if not present or set(present) in ({"train", "val"}, {"train", "val", "test"}):
+        return None
+    return (f"warning: {sets} holds only {', '.join(p + '.txt' for p in present)}: ignored (used "
+            "are train.txt with val.txt, the test split, and optionally test.txt); the splits are "
+            "drawn from all frames by data.test_fraction and data.val_fraction")
+
+
 def write_split_file(path: str | os.PathLike, frame_ids: Sequence[str]) -> None:
     """Writes one id per line, atomically."""
     atomic_write_bytes(Path(path), "".join(f"{i}\n" for i in frame_ids).encode())

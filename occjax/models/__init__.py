@@ -8,7 +8,8 @@ changes a logit.
 
 ``config.model.matmul_dtype`` (``"float32"`` | ``"bfloat16"``, default ``"float32"`` when a
 config lacks it) is PointNet's shared-MLP matmul dtype (:class:`PointNet`); DGCNN takes only
-``"float32"`` (a :class:`occjax.config.ConfigError` naming the field otherwise).
+``"float32"`` (a ValueError naming the field otherwise, which ``occjax.config`` reports as a
+ConfigError).
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ import jax
 import ml_collections
 from flax import nnx
 
-from occjax.config import ConfigError
 from occjax.models.pointnet import (
     MATMUL_DTYPES,
     PointNet,
@@ -51,14 +51,14 @@ def make_model(model_config: ml_collections.ConfigDict, *, input_dim: int, num_c
 
 
 def check_matmul_dtype_field(model_config: ml_collections.ConfigDict) -> None:
-    """ConfigError unless ``model.matmul_dtype`` (``"float32"`` when absent) is one of
+    """ValueError unless ``model.matmul_dtype`` (``"float32"`` when absent) is one of
     :data:`MATMUL_DTYPES` and, for a model other than PointNet, ``"float32"``."""
     value = model_config.get("matmul_dtype", "float32")
     if value not in MATMUL_DTYPES:
-        raise ConfigError(f"model.matmul_dtype={value!r}: must be one of "
+        raise ValueError(f"model.matmul_dtype={value!r}: must be one of "
                           f"{', '.join(MATMUL_DTYPES)}")
     if value != "float32" and "matmul_dtype" not in _EXTRA.get(model_config.get("name"), ()):
-        raise ConfigError(f"model.matmul_dtype={value!r}: only pointnet takes it; "
+        raise ValueError(f"model.matmul_dtype={value!r}: only pointnet takes it; "
                           f"model.name={model_config.get('name')!r} needs 'float32'")
 
 

@@ -1,8 +1,7 @@
 """``python -m occjax.synthetic --out DIR --frames N --seed S``."""
 
-import sys
-
+from occjax import cli
 from occjax.synthetic.generate import main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run(cli.entry_point(main))

@@ -332,7 +332,9 @@ def config_with(config: SceneConfig, overrides: Sequence[str]) -> SceneConfig:
         if name not in target or name == "sensor":
             raise ValueError(f"override {item!r}: unknown setting {key!r}")
         target[name] = parsed
-    return SceneConfig.from_dict(d)
+    from occjax.config import dataclass_from
+
+    return dataclass_from(SceneConfig, d, "scene")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

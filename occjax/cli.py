@@ -1,0 +1,80 @@
+"""One error path for every entry point (``python -m occjax.<tool>``).
+
+:func:`entry_point` wraps a tool's ``main(argv) -> int``: an error a user can act on is one
+line ``error: ...`` on stderr naming the file or config field, never a traceback, and the exit
+status says what happened:
+
+* 0: done; 1: an error of the data, a file or the run (:data:`EXIT_ERROR`);
+* 2: a bad config, override or argument (``ConfigError``; :data:`EXIT_CONFIG`);
+* 130: interrupted (Ctrl-C): ``interrupted; run the same command to resume``
+  (:data:`EXIT_INTERRUPTED`). Whatever finished is kept (every write is atomic, every epoch
+  checkpointed), so the same command continues.
+"""
+
+from __future__ import annotations
+
+import errno
+import functools
+import sys
+from collections.abc import Callable, Sequence
+
+from occjax.config import ConfigError
+
+EXIT_ERROR = 1
+EXIT_CONFIG = 2
+EXIT_INTERRUPTED = 130
+INTERRUPTED = "interrupted; run the same command to resume"
+
+# errors that mean "the disk (or the file-size limit) is full"
+_FULL = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+
+
+def error_message(err: BaseException) -> str:
+    """The one-line message of an error (an OSError by its path and reason)."""
+    if isinstance(err, OSError) and err.filename is not None:
+        reason = err.strerror or str(err)
+        if err.errno in _FULL:
+            reason += " (the disk or the file-size limit is full; free space and rerun)"
+        target = f" -> {err.filename2}" if err.filename2 else ""
+        return f"{err.filename}{target}: {reason}"
+    text = str(err) or type(err).__name__
+    return " ".join(text.split("\n")[:1]) if isinstance(err, OSError) else text
+
+
+def report(err: BaseException) -> int:
+    """Prints ``error: ...`` for ``err``; its exit status."""
+    print(f"error: {error_message(err)}", file=sys.stderr, flush=True)
+    return EXIT_CONFIG if isinstance(err, ConfigError) else EXIT_ERROR
+
+
+def interrupted() -> int:
+    """Prints the one interrupt line; exit status 130."""
+    print(f"\n{INTERRUPTED}", file=sys.stderr, flush=True)
+    return EXIT_INTERRUPTED
+
+
+def entry_point(main: Callable[[Sequence[str] | None], int | None]) -> Callable:
+    """``main`` with the errors users meet turned into one ``error: ...`` line and the exit
+    status of the module docstring (``main`` returning None means 0)."""
+
+    @functools.wraps(main)
+    def wrapped(argv: Sequence[str] | None = None) -> int:
+        try:
+            return int(main(argv) or 0)
+        except KeyboardInterrupt:
+            return interrupted()
+        except (OSError, ValueError, RuntimeError, FloatingPointError, ImportError,
+                EOFError) as err:  # ConfigError, KittiFormatError, JSON errors are ValueErrors
+            return report(err)
+
+    return wrapped
+
+
+def run(main: Callable[[Sequence[str] | None], int]) -> None:
+    """``sys.exit(main())``, with a Ctrl-C that lands outside ``main`` (at start-up or exit)
+    reported the same way."""
+    try:
+        code = main()
+    except KeyboardInterrupt:
+        code = interrupted()
+    sys.exit(code)
