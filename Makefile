@@ -41,7 +41,7 @@ lint: $(STAMP)
 	$(PY) -m ruff check occjax configs tests
 
 exp: $(STAMP)
-	$(RUN_ENV) $(PY) -m occjax.train --config $(CONFIG) --workdir $(WORKDIR) $(ARGS)
+	$(RUN_ENV) $(PY) -m occjax.train --config "$(CONFIG)" --workdir "$(WORKDIR)" $(ARGS)
 
 sweep: $(STAMP)
 	$(RUN_ENV) $(PY) -m occjax.sweep $(ARGS)

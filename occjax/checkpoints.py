@@ -9,6 +9,15 @@ the best one by validation mean-class accuracy (earliest epoch on ties; the trai
 it), so "latest" and "best" can never disagree with each other after a kill: there is nothing
 to update twice. Temporary
 folders of a save cut short (SIGKILL) are removed when the manager opens.
+
+Verification: the meta item holds a BLAKE2b digest of every saved array (its dtype, shape and
+bytes) and of itself, written in the same commit. Every restore checks the arrays it gives back
+against them (what orbax and tensorstore check does not cover the array data: without these
+digests a flipped bit in a data file restores as a changed parameter), so a damaged file is a
+:class:`CheckpointCorrupt` naming the epoch's folder and the arrays, or the metadata file that
+cannot be read; a resume (:meth:`Checkpoints.restore_latest`) then takes the newest intact
+epoch and names the ones it skipped. A Ctrl-C during a save is held back until the epoch is
+committed; a failed save (a full disk) is one error naming its folder.
 """
 
 from __future__ import annotations

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import errno
 import functools
+import os
 import sys
 from collections.abc import Callable, Sequence
 
@@ -72,9 +73,15 @@ def entry_point(main: Callable[[Sequence[str] | None], int | None]) -> Callable:
 
 def run(main: Callable[[Sequence[str] | None], int]) -> None:
     """``sys.exit(main())``, with a Ctrl-C that lands outside ``main`` (at start-up or exit)
-    reported the same way."""
+    reported the same way. An interrupted process ends at once (``os._exit`` after flushing):
+    the interpreter's teardown while XLA threads are still compiling or running can crash
+    (SIGSEGV, exit 139) instead of exiting 130; everything of the run is already on disk."""
     try:
         code = main()
     except KeyboardInterrupt:
         code = interrupted()
+    if code == EXIT_INTERRUPTED:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
     sys.exit(code)
