@@ -14,7 +14,6 @@ field takes ``3``). Unknown keys are errors naming the key and the valid keys be
 from __future__ import annotations
 
 import ast
-import dataclasses
 import importlib.machinery
 import importlib.util
 import json
@@ -27,12 +26,10 @@ from typing import Any
 
 import ml_collections
 
+from occjax.config_fields import ConfigError, dataclass_from  # noqa: F401  (re-exported)
+
 CONFIGS_DIR = Path(__file__).resolve().parents[1] / "configs"
 _NOT_CONFIGS = {"common", "__init__"}
-
-
-class ConfigError(ValueError):
-    """A config name, file or override is wrong; the message says what and where."""
 
 
 # Fields that older configs held and that now follow from ``config.input`` alone.
@@ -203,48 +200,6 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str])
                 node[leaf] = value
         except (TypeError, ValueError) as err:
             raise ConfigError(f"override {item!r}: {err}") from err
-
-
-def dataclass_from(cls, values: Any, where: str):
-    """A settings dataclass ``cls`` from a config section's dict (lists become tuples, nested
-    dataclass fields are built the same way); ConfigError naming ``where.key`` for an unknown
-    field or a value its ``__post_init__`` rejects (with the value and what is allowed)."""
-    if isinstance(values, ml_collections.ConfigDict):
-        values = values.to_dict()
-    if not isinstance(values, dict):
-        raise ConfigError(f"{where}={values!r}: must be a section of {cls.__name__} fields")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - set(fields))
-    if unknown:
-        raise ConfigError(f"{where} has keys {', '.join(unknown)} that {cls.__name__} does not "
-                          f"have; keys there: {', '.join(sorted(fields))}")
-    kwargs = {}
-    for name, value in values.items():
-        nested = _dataclass_type(cls, fields[name])
-        is_section = isinstance(value, (dict, ml_collections.ConfigDict))
-        kwargs[name] = (dataclass_from(nested, value, f"{where}.{name}")
-                        if nested is not None and is_section else _tuples(value))
-    try:
-        return cls(**kwargs)
-    except (TypeError, ValueError) as err:
-        # the dataclass names its field as Class.field: say where it is in the config instead
-        message = str(err).replace(f"{cls.__name__}.", f"{where}.")
-        raise ConfigError(message if f"{where}." in message else f"{where}: {message}") from None
-
-
-def _tuples(value: Any) -> Any:
-    return tuple(_tuples(v) for v in value) if isinstance(value, (list, tuple)) else value
-
-
-def _dataclass_type(cls, field) -> type | None:
-    """The dataclass type of a field of ``cls`` (None when it is not one)."""
-    default = field.default
-    if dataclasses.is_dataclass(default) and not isinstance(default, type):
-        return type(default)
-    factory = field.default_factory
-    if factory is not dataclasses.MISSING and dataclasses.is_dataclass(factory):
-        return factory
-    return None
 
 
 def to_json_dict(config: ml_collections.ConfigDict) -> dict[str, Any]:

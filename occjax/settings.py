@@ -12,7 +12,7 @@ import dataclasses
 
 import ml_collections
 
-from occjax.config import ConfigError, dataclass_from
+from occjax.config_fields import ConfigError, dataclass_from
 from occjax.frame import FrameSettings
 from occjax.ground import GroundConfig
 from occjax.input_pipeline import AugmentConfig

@@ -52,6 +52,8 @@ def write_kitti_root(root: Path) -> Path:
     for name, objs in toy_splits().items():
         frames = list(dict.fromkeys(objs.frame_ids.tolist()))
         (root / "ImageSets" / f"{name}.txt").write_text("\n".join(frames) + "\n")
+        for frame in frames:  # the split files must name frames with a scan
+            (root / "training" / "velodyne" / f"{frame}.bin").touch()
     return root
 
 
@@ -94,7 +96,7 @@ def make_config(root: Path, cache_dir: Path):
     from occjax.ground import GroundConfig
     from occjax.occlusion import OcclusionConfig
 
-    cfg = tiny_config(epochs=1)
+    cfg = tiny_config(num_classes=5, epochs=1)  # a KITTI source takes 5 or 7 classes
     cfg.train.lr = 1e-4  # Adam's first steps are ~lr * sign(g): keep last-bit sign flips small
     cfg.data.update(
         {

@@ -332,7 +332,7 @@ def config_with(config: SceneConfig, overrides: Sequence[str]) -> SceneConfig:
         if name not in target or name == "sensor":
             raise ValueError(f"override {item!r}: unknown setting {key!r}")
         target[name] = parsed
-    from occjax.config import dataclass_from
+    from occjax.config_fields import dataclass_from
 
     return dataclass_from(SceneConfig, d, "scene")
 
