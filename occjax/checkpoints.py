@@ -4,11 +4,11 @@
 ``params``, ``batch_stats``, ``opt_state``; parameters by their module paths, so a checkpoint
 stays readable when the state grows a field) and a JSON ``meta`` item (epoch, best so far, the
 epoch's metrics line). Each epoch is one save, i.e. one atomic commit of orbax (written to a
-temporary folder, renamed when complete). The preservation policy keeps the latest epoch and
-the best one by validation mean-class accuracy (earliest epoch on ties; the training loop names
-it), so "latest" and "best" can never disagree with each other after a kill: there is nothing
-to update twice. Temporary
-folders of a save cut short (SIGKILL) are removed when the manager opens.
+temporary folder, renamed when complete). The preservation policy keeps the two newest epochs
+(the one before the latest is the fallback when the latest is found damaged) and the best one
+by validation mean-class accuracy (earliest epoch on ties; the training loop names it), so
+"latest" and "best" can never disagree with each other after a kill: there is nothing to update
+twice. Temporary folders of a save cut short (SIGKILL) are removed when the manager opens.
 
 Verification: the meta item holds a BLAKE2b digest of every saved array (its dtype, shape and
 bytes) and of itself, written in the same commit. Every restore checks the arrays it gives back
@@ -153,8 +153,9 @@ def meta_digest(meta: dict) -> str:
 
 
 class KeepLatestAndBest:
-    """Preservation policy: the newest step and ``best`` (set by the training loop before each
-    save); every step while ``best`` is unknown."""
+    """Preservation policy: the two newest steps (the one before the newest is what a resume
+    falls back to when the newest is damaged) and ``best`` (set by the training loop before
+    each save); every step while ``best`` is unknown."""
 
     def __init__(self):
         self.best: int | None = None
@@ -162,8 +163,8 @@ class KeepLatestAndBest:
     def should_preserve(self, checkpoints, *, context) -> list[bool]:
         if self.best is None or not checkpoints:
             return [True] * len(checkpoints)
-        newest = max(info.step for info in checkpoints)
-        return [info.step in (newest, self.best) for info in checkpoints]
+        newest = sorted((info.step for info in checkpoints), reverse=True)[:2]
+        return [info.step in (*newest, self.best) for info in checkpoints]
 
 
 def _rank(metrics: dict) -> tuple[float, int]:

@@ -103,12 +103,12 @@ def test_rerun_keeps_config_json_and_extends_epochs(tmp_path):
     train.train_and_evaluate(longer, tmp_path, datasets=_data(), progress=False)
     assert json.loads((tmp_path / "config.json").read_text())["train"]["epochs"] == 3
     assert len((tmp_path / "metrics.jsonl").read_text().splitlines()) == 3
-    # latest (3) and best are what is kept, nothing else
+    # the two newest (3, 2) and best are what is kept, nothing else
     ckpt = Checkpoints(tmp_path, read_only=True)
     steps = ckpt.manager.all_steps()
     best = max(json.loads(x)["val_mean_class_accuracy"]
                for x in (tmp_path / "metrics.jsonl").read_text().splitlines())
-    assert 3 in steps and ckpt.best_epoch() in steps and len(steps) <= 2
+    assert {2, 3} <= set(steps) and ckpt.best_epoch() in steps and len(steps) <= 3
     assert ckpt._meta(ckpt.best_epoch())["metrics"]["val_mean_class_accuracy"] == best
     ckpt.close()
 
