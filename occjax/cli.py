@@ -5,7 +5,8 @@ line ``error: ...`` on stderr naming the file or config field, never a traceback
 status says what happened:
 
 * 0: done; 1: an error of the data, a file or the run (:data:`EXIT_ERROR`);
-* 2: a bad config, override or argument (``ConfigError``; :data:`EXIT_CONFIG`);
+* 2: a bad config, override or argument (``ConfigError``, :class:`UsageError`;
+  :data:`EXIT_CONFIG`);
 * 130: interrupted (Ctrl-C): ``interrupted; run the same command to resume``
   (:data:`EXIT_INTERRUPTED`). Whatever finished is kept (every write is atomic, every epoch
   checkpointed), so the same command continues.
@@ -26,6 +27,10 @@ EXIT_CONFIG = 2
 EXIT_INTERRUPTED = 130
 INTERRUPTED = "interrupted; run the same command to resume"
 
+class UsageError(ValueError):
+    """Command-line arguments that do not go together; exit status 2."""
+
+
 # errors that mean "the disk (or the file-size limit) is full"
 _FULL = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
 
@@ -45,7 +50,7 @@ def error_message(err: BaseException) -> str:
 def report(err: BaseException) -> int:
     """Prints ``error: ...`` for ``err``; its exit status."""
     print(f"error: {error_message(err)}", file=sys.stderr, flush=True)
-    return EXIT_CONFIG if isinstance(err, ConfigError) else EXIT_ERROR
+    return EXIT_CONFIG if isinstance(err, (ConfigError, UsageError)) else EXIT_ERROR
 
 
 def interrupted() -> int:
