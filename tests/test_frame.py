@@ -74,10 +74,13 @@ def expected_capacities(bounds: OcclusionConfig, n_rays: int, n_steps: int):
 @pytest.mark.parametrize("bounds", [BOUNDS, OcclusionConfig(max_rays_per_object=4096,
                                                             max_occluded_per_object=16384)])
 def test_object_chunks_group_boxes_by_their_own_capacities(bounds):
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(1)
     m = 37
-    n_rays = rng.choice([0, 3, 200, 511, 512, 513, 3000, 9000, 20000], m)
-    n_steps = rng.choice([0, 10, 2048, 2049, 30000, 40000, 300000], m)
+    # mostly small boxes (so that groups end in partial chunks), some on and beyond each rung
+    n_rays = rng.choice([0, 3, 200, 511, 512, 513, 3000, 9000, 20000], m,
+                        p=[0.15, 0.15, 0.15, 0.15, 0.1, 0.1, 0.1, 0.05, 0.05])
+    n_steps = rng.choice([0, 10, 2048, 2049, 30000, 40000, 300000], m,
+                         p=[0.3, 0.3, 0.1, 0.1, 0.1, 0.05, 0.05])
     chunks = fr.object_chunks(bounds, n_rays, n_steps)
     caps = [expected_capacities(bounds, int(r), int(k))
             for r, k in zip(n_rays, n_steps, strict=True)]
@@ -105,6 +108,7 @@ def test_object_chunks_group_boxes_by_their_own_capacities(bounds):
         per_key.setdefault((rays, occluded), []).append((len(rows), count))
     for parts in per_key.values():
         assert all(count == size for size, count in parts[:-1])
+    assert any(1 < count < len(rows) for rows, count, _, _ in chunks)  # a partial chunk
 
 
 def test_pool_capacities_cut_to_the_pool_ladder():
