@@ -156,6 +156,42 @@ def test_train_batches_reshuffle_every_epoch_from_seed_and_epoch():
         next(ip.train_batches(objects, 11, 0, 1))
 
 
+def test_mixed_batches_pass_once_over_the_primary_part_and_cycle_the_others():
+    primary, other = numbered_objects(10), numbered_objects(3)
+    other = ip.Objects(**{**other.__dict__, "labels": other.labels + 100,
+                          "points": other.points + 100, "globals": other.globals + 100})
+    mixed = ip.MixedObjects((primary, other), (0.75, 0.25))
+    assert ip.mixed_batch_counts(mixed.shares, 4) == [3, 1]
+
+    def epoch(e):
+        rows = []
+        for batch in ip.mixed_train_batches(mixed, 4, seed=2, epoch=e):
+            r = batch["labels"]
+            np.testing.assert_array_equal(batch["points"][:, 0, 0], r)  # rows stay together
+            np.testing.assert_array_equal(batch["globals"][:, 0], r + 0.5)
+            assert (r[:3] < 100).all() and r[3] >= 100  # the primary part's objects first
+            rows.append(r)
+        return np.stack(rows)
+
+    orders = [epoch(e) for e in range(1, 9)]
+    for rows in orders:
+        assert rows.shape == (10 // 3, 4)  # one pass over the primary part
+        assert len(set(rows[:, :3].ravel())) == 9  # each of its objects at most once
+        assert sorted(rows[:, 3]) == [100, 101, 102]  # a pass over the other part
+    assert len({o.tobytes() for o in orders}) == len(orders)  # reshuffled every epoch
+    np.testing.assert_array_equal(epoch(3), orders[2])
+
+
+def test_network_inputs_keep_every_object():
+    arrays = preprocessed()
+    mode = ip.input_mode("raw_box")
+    points, mask, glob = ip.network_inputs(arrays, mode, "box")
+    objects = ip.model_inputs(arrays, mode, frame="box", min_points=0)
+    np.testing.assert_array_equal(points, objects.points)
+    np.testing.assert_array_equal(mask, objects.mask)
+    np.testing.assert_array_equal(glob, arrays["box"][:, 3:6])
+
+
 def test_eval_batches_every_object_once_in_order_then_padding():
     objects = numbered_objects(10)
     batches = list(ip.eval_batches(objects, 4))

@@ -110,10 +110,11 @@ def test_best_epoch_is_the_earliest_of_equal_validation_scores(tmp_path, monkeyp
     real = train.evaluate
     tested = []
 
-    def fake_evaluate(eval_fn, state, objects, *args):
-        report, probs = real(eval_fn, state, objects, *args)
-        if objects is datasets["val"]:
-            report = {**report, "mean_class_accuracy": next(scores)}
+    def fake_evaluate(eval_fn, state, objects, *args, **kwargs):
+        report, probs = real(eval_fn, state, objects, *args, **kwargs)
+        if objects is datasets["val"]:  # the record's mean-class accuracy, set by hand
+            key = "mean_class" if "mean_class" in report else "mean_class_accuracy"
+            report = {**report, key: next(scores)}
         else:
             tested.append(int(np.asarray(state.step).reshape(-1)[0]))
         return report, probs
