@@ -659,7 +659,8 @@ def test_realism_bench_on_the_synthetic_and_real_frames(root, kitti_root, tmp_pa
     assert fit["b"] == pytest.approx(-2.0) and fit["a"] == pytest.approx(np.log10(4e4))
     assert (
         realism.main(
-            ["--synthetic", str(root), "--kitti", str(kitti_root), "--plot", str(tmp_path)]
+            ["--synthetic", str(root), "--kitti", str(kitti_root), "--plot", str(tmp_path),
+             "--no-occlusion"]
         )
         == 0
     )
@@ -671,6 +672,9 @@ def test_realism_bench_on_the_synthetic_and_real_frames(root, kitti_root, tmp_pa
         "realism_shape.png",
         "realism_sizes.png",
     ]
-    assert realism.main(["--synthetic", str(root), "--kitti", str(kitti_root), "--json"]) == 0
+    # (the occlusion statistics, slow, are tested in tests/test_realism.py)
+    assert realism.main(
+        ["--synthetic", str(root), "--kitti", str(kitti_root), "--json", "--no-occlusion"]
+    ) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["real_objects"] == 65 and set(rep["transfer"]) == {"size", "knn"}
