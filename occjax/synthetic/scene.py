@@ -54,7 +54,7 @@ from occjax.synthetic import raycast as rc
 from occjax.synthetic import shapes as sh
 from occjax.synthetic import terrain as tr
 
-GENERATOR_VERSION = "5"
+GENERATOR_VERSION = "4"
 
 # KITTI's calibration of drive 2011_09_26 (the common object-benchmark calibration).
 KITTI_P2 = np.array(
@@ -135,10 +135,7 @@ CLASS_ZONES = (
     ("Truck", (("lane", 0.5), ("parking", 0.3), ("cross", 0.2))),
     ("Pedestrian", (("sidewalk", 0.8), ("crossing", 0.2))),
     ("Cyclist", (("bike", 0.75), ("sidewalk", 0.25))),
-    # the real trams of ../shared/kitti and kitti_seq (3 trams, 53 labels) run 8-10 m beside the
-    # sensor's lane (median |lateral| 10.4 m; v4 scenes: 6.2 m), seen near end-on (view angle
-    # 5-20 deg) and rarely behind lane traffic: own track beds beside the road dominate
-    ("Tram", (("tracks", 0.35), ("side_tracks", 0.5), ("cross", 0.15))),
+    ("Tram", (("tracks", 0.6), ("side_tracks", 0.2), ("cross", 0.2))),
     ("Misc", (("parking", 0.35), ("sidewalk", 0.65))),
 )
 

@@ -151,10 +151,7 @@ def _paint(rng) -> float:
 
 # Glass: the HDL-64E gets few returns from vehicle windows (KITTI's cars, vans and trams show
 # hardly any points in the top 30 % of their boxes at range; `python -m occjax.bench realism`).
-# Car glass: the real cars of ../shared/kitti and kitti_seq within 20 m (89) return more points
-# (median log10 n 2.92 against 2.70 at 0.85) and higher in the box (median point height 0.44 of
-# the box against 0.38): the laser passes the windows and returns from seats and headrests
-GLASS_ALBEDO, GLASS_DROPOUT = 0.06, 0.7
+GLASS_ALBEDO, GLASS_DROPOUT = 0.06, 0.85
 VAN_GLASS_DROPOUT, TRUCK_GLASS_DROPOUT, TRAM_GLASS_DROPOUT = 0.8, 0.7, 0.75
 
 
