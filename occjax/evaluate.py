@@ -24,7 +24,9 @@ accuracy and listed as absent. ``--json`` prints one JSON line per object (frame
 truth, kitti_occluded, distance, n_points, n_occluded, in_metrics, predicted, probability,
 probs) and as the LAST line the summary (objects, overall, mean_class, per_class {name: {n,
 acc}}, per_occlusion, per_distance {band: {n, overall, mean_class}}, confusion (rows: true
-class), classes, absent_classes, and counts of what was left out).
+class), classes, absent_classes, ci95 {overall: [lo, hi], mean_class: [lo, hi]: 95 % intervals
+of a bootstrap resampling frames, ``occjax.bootstrap``}, data, predictions, and counts of what
+was left out: the metrics record of ``occjax.metrics.metrics_record``).
 
 ``--plot DIR`` writes ``confusion_matrix.png`` and ``per_class_accuracy.png`` there (as
 ``make exp`` does). ``--write-labels DIR`` writes each frame's label file to ``DIR/<id>.txt``:
@@ -34,6 +36,12 @@ every non-DontCare line with the predicted class as its type and the predicted p
 an object predicted ``Vehicle`` keeps its input type when that is Car, Van or Truck (the model
 does not tell those apart) and is written ``Car`` otherwise. ``--cache DIR`` reads and fills the
 preprocessing cache there (``occjax.preprocess``; frames with their own labels only).
+
+``--box-noise CENTRE_M,SIZE_FRAC,YAW_DEG`` (e.g. ``0.2,0.1,5``) perturbs every box before the
+per-frame processing, as a detector's boxes would be (``occjax.data.boxes.perturb_frame``:
+Gaussian errors with these standard deviations, seeded by ``--box-noise-seed`` and the frame):
+the object's points are those inside the perturbed box, and every input is computed from it.
+The summary records the noise (``box_noise``); without the flag the boxes are the labels'.
 """
 
 from __future__ import annotations
@@ -42,7 +50,6 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import math
 import sys
 from collections.abc import Sequence
 from contextlib import closing
@@ -53,6 +60,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from occjax import metrics, predict, preprocess
+from occjax.data.boxes import BoxNoise, parse_box_noise, perturb_frame
 from occjax.data.classes import IGNORED, class_index
 from occjax.data.dataset import list_frames
 from occjax.data.kitti import (
@@ -66,9 +74,8 @@ from occjax.datasets import frame_settings
 from occjax.frame import process_frame
 
 # Bumped when the evaluation's results change for the same run and data (the sweep's cache).
-EVAL_VERSION = 1
-# (name, lower bound, upper bound) in m of the distance from the sensor in the ground plane
-DISTANCE_BANDS = (("0-20", 0.0, 20.0), ("20-40", 20.0, 40.0), ("40+", 40.0, math.inf))
+EVAL_VERSION = 2
+DISTANCE_BANDS = metrics.DISTANCE_BANDS
 VEHICLE_TYPES = ("Car", "Van", "Truck")
 # objects classified at a time (a multiple of the batch size), so that a whole dataset's
 # samples are never held at once
@@ -132,8 +139,8 @@ def _frame_ids(root, split: str, frame_ids, labels_dir) -> list[str]:
 
 def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | None = None,
                     split: str = "training", labels_dir=None, batch_size: int = 128, *,
-                    cache_dir=None, progress: bool = False
-                    ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+                    cache_dir=None, progress: bool = False, box_noise: BoxNoise | None = None,
+                    box_noise_seed: int = 0) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Every object of the frames classified by ``trained`` (see the module docstring).
 
     Args:
@@ -142,6 +149,8 @@ def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | N
       labels_dir: folder of ``<id>.txt`` label files used instead of the frames' own.
       cache_dir: read / fill the preprocessing cache there (``occjax.preprocess``; the same
         arrays as ``process_frame``); only without ``labels_dir``.
+      box_noise: every box perturbed first (``perturb_frame`` with ``box_noise_seed``); not
+        with ``cache_dir`` (the cache holds the exact boxes' arrays).
     Returns:
       (rows, summary): one dict per object in frame then label order, and :func:`summarise`.
     """
@@ -151,6 +160,10 @@ def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | N
     if int(batch_size) < 1:
         raise ValueError(f"batch size must be >= 1, got {batch_size}")
     ids = _frame_ids(root, split, frame_ids, labels_dir)
+    noisy = box_noise is not None and not box_noise.is_zero
+    if noisy and cache_dir is not None:
+        raise ValueError("the preprocessing cache holds the exact boxes: leave out the cache "
+                         "with box noise")
     settings = frame_settings(config)
     folder = (preprocess.cache_folder(root, split, settings, cache_dir)
               if cache_dir is not None and labels_dir is None else None)
@@ -199,6 +212,8 @@ def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | N
             else:
                 labels = None if labels_dir is None else label_file(root, split, fid, labels_dir)
                 frame = predict.frame_with_labels(root, fid, split, labels)
+                if noisy:
+                    frame = perturb_frame(frame, box_noise, box_noise_seed)
                 arrays = process_frame(frame, settings)
             if len(arrays["index"]):
                 pending.append((fid, {k: arrays[k] for k in keep}))
@@ -207,61 +222,49 @@ def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | N
                 flush()
                 queued = 0
     flush()
-    summary = summarise(rows, trained.names)
+    box_record = {**box_noise._asdict(), "seed": int(box_noise_seed)} if noisy else None
+    summary = summarise(rows, trained.names, data={
+        "source": "kitti", "root": str(root), "split": split,
+        "labels": None if labels_dir is None else str(labels_dir),
+        **({"box_noise": box_record} if noisy else {})})
     summary.update(frames=len(ids), root=str(root), split=split,
                    labels=None if labels_dir is None else str(labels_dir),
                    input=str(config.input), model=str(config.model.name),
                    num_classes=num_classes, min_points=min_points,
-                   config=config.get("config_name"))
+                   config=config.get("config_name"),
+                   box_noise=box_record)
     return rows, summary
 
 
-def _scores(truth: np.ndarray, pred: np.ndarray, num_classes: int) -> dict[str, Any]:
-    return {"n": int(truth.size), "overall": metrics.overall_accuracy(truth, pred),
-            "mean_class": metrics.mean_class_accuracy(truth, pred, num_classes)}
-
-
-def summarise(rows: Sequence[dict[str, Any]], names: Sequence[str]) -> dict[str, Any]:
-    """The metrics of the rows with ``in_metrics`` (JSON-ready: NaN -> None).
-
-    Keys: objects, overall, mean_class (over the classes present), per_class {name: {n, acc}},
-    per_occlusion {"0".."3": {n, overall, mean_class}}, per_distance {band: {...}}, confusion
-    [true][predicted], classes, absent_classes; predicted (all objects), ignored (types without
-    a class), too_few_points (fewer measured points than data.min_points), overflow {objects,
-    points} (points beyond the occlusion capacities, dropped).
+def summarise(rows: Sequence[dict[str, Any]], names: Sequence[str], data: Any = None
+              ) -> dict[str, Any]:
+    """The metrics record (``occjax.metrics.metrics_record``: overall, mean_class, per_class,
+    per_occlusion, per_distance, confusion, ci95, predictions, ...) of the rows with
+    ``in_metrics``, plus what was left out: predicted (all objects), ignored (types without a
+    class), too_few_points (fewer measured points than data.min_points), overflow {objects,
+    points} (points beyond the occlusion capacities, dropped). JSON-ready (NaN -> None).
     """
     names = list(names)
-    c = len(names)
     used = [r for r in rows if r["in_metrics"]]
-    truth = np.array([names.index(r["truth"]) for r in used], np.int64)
-    pred = np.array([names.index(r["predicted"]) for r in used], np.int64)
-    level = np.array([r["kitti_occluded"] for r in used], np.int64)
-    dist = np.array([r["distance"] for r in used], np.float64)
-    confusion = metrics.confusion_matrix(truth, pred, c)
-    support = confusion.sum(axis=1)
-    acc = metrics.per_class_accuracy(truth, pred, c)
-    summary = {
-        "objects": len(used),
-        "overall": metrics.overall_accuracy(truth, pred),
-        "mean_class": metrics.mean_class_accuracy(truth, pred, c),
-        "per_class": {n: {"n": int(support[i]), "acc": float(acc[i])}
-                      for i, n in enumerate(names)},
-        "per_occlusion": {str(lv): _scores(truth[level == lv], pred[level == lv], c)
-                          for lv in metrics.OCCLUSION_LEVELS},
-        "per_distance": {band: _scores(truth[(dist >= lo) & (dist < hi)],
-                                       pred[(dist >= lo) & (dist < hi)], c)
-                         for band, lo, hi in DISTANCE_BANDS},
-        "confusion": confusion.tolist(),
-        "classes": names,
-        "absent_classes": [n for i, n in enumerate(names) if support[i] == 0],
+    summary = metrics.metrics_record(
+        np.array([names.index(r["truth"]) for r in used], np.int64),
+        np.array([names.index(r["predicted"]) for r in used], np.int64),
+        names,
+        np.array([r["frame"] for r in used], dtype=str),
+        np.array([r["index"] for r in used], np.int64),
+        occluded=np.array([r["kitti_occluded"] for r in used], np.int64),
+        distance=np.array([r["distance"] for r in used], np.float64),
+        data=data,
+    )
+    summary.update({
         "predicted": len(rows),
         "ignored": sum(r["truth"] is None for r in rows),
         "too_few_points": sum(r["truth"] is not None and not r["in_metrics"] for r in rows),
         # points (measured or occluded) beyond the run's occlusion capacities, dropped
         "overflow": {"objects": sum(r.get("n_overflow", 0) > 0 for r in rows),
                      "points": sum(r.get("n_overflow", 0) for r in rows)},
-    }
-    return metrics.nan_to_none(summary)
+    })
+    return summary
 
 
 # ------------------------------------------------------------------------------ label files
@@ -322,12 +325,20 @@ def write_predicted_labels(out_dir, root, split: str, frame_ids: Sequence[str],
 # ----------------------------------------------------------------------------------- output
 
 
+def _interval(summary: dict[str, Any], key: str) -> str:
+    lo, hi = (summary.get("ci95") or {}).get(key) or (None, None)
+    return "" if lo is None else f"  (95 % CI {lo:.3f}-{hi:.3f}, frames resampled)"
+
+
 def format_summary(summary: dict[str, Any], workdir="") -> str:
     """The summary as text tables."""
     f = metrics.fmt
     names = summary["classes"]
     where = Path(summary["root"]) / summary["split"]
     labels = f" with labels from {summary['labels']}" if summary.get("labels") else ""
+    if summary.get("box_noise"):
+        labels += " and boxes perturbed by {centre_m:g} m / {size_frac:g} / {yaw_deg:g} deg " \
+            "(seed {seed})".format(**summary["box_noise"])
     lines = [
         f"== {workdir or summary.get('config') or 'run'} ({summary['config']}, input "
         f"{summary['input']}, {summary['model']}, {summary['num_classes']} classes) on {where}"
@@ -338,8 +349,8 @@ def format_summary(summary: dict[str, Any], workdir="") -> str:
         *([f"warning: {summary['overflow']['points']} points beyond the run's occlusion "
              f"capacities dropped in {summary['overflow']['objects']} objects (raise "
              "config.occlusion.max_*)"] if summary.get("overflow", {}).get("points") else []),
-        f"overall accuracy     {f(summary['overall'])}",
-        f"mean class accuracy  {f(summary['mean_class'])}"
+        f"overall accuracy     {f(summary['overall'])}{_interval(summary, 'overall')}",
+        f"mean class accuracy  {f(summary['mean_class'])}{_interval(summary, 'mean_class')}"
         + (f"  (absent classes left out: {', '.join(summary['absent_classes'])})"
            if summary["absent_classes"] else ""),
         "",
@@ -401,7 +412,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--cache", default=None, metavar="DIR",
                         help="read / fill the preprocessing cache under DIR (e.g. "
                         "data/preprocessed; not with --labels)")
+    parser.add_argument("--box-noise", default=None, metavar="C,S,Y",
+                        help="perturb every box first: Gaussian centre (m per axis), relative "
+                        "size and yaw (degrees) errors, e.g. 0.2,0.1,5 (not with --cache)")
+    parser.add_argument("--box-noise-seed", type=int, default=0, metavar="N",
+                        help="seed of the box noise (default 0; with the frame number)")
     args = parser.parse_args(argv)
+    try:
+        box_noise = None if args.box_noise is None else parse_box_noise(args.box_noise)
+    except ValueError as err:
+        parser.error(f"--box-noise: {err}")
+    if box_noise is not None and not box_noise.is_zero and args.cache is not None:
+        parser.error("--cache holds the exact boxes; leave it out with --box-noise")
     if args.batch_size < 1:
         parser.error(f"--batch-size must be >= 1, got {args.batch_size}")
     try:
@@ -421,7 +443,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         train.enable_compile_cache(trained.config)
         rows, summary = evaluate_folder(trained, args.root, ids, args.split, args.labels,
                                         args.batch_size, cache_dir=args.cache,
-                                        progress=not args.json)
+                                        progress=not args.json, box_noise=box_noise,
+                                        box_noise_seed=args.box_noise_seed)
         summary["workdir"] = str(args.workdir)
         if args.write_labels is not None:
             write_predicted_labels(args.write_labels, args.root, args.split, ids, rows,
