@@ -169,7 +169,8 @@ def scan_problem(points: np.ndarray) -> str | None:
 def _layout_hint(raw: bytes) -> str:
     """A guess at the layout of a scan that is not KITTI's (N, 4) float32, for the error."""
     if len(raw) % 32 == 0:
-        as_f64 = np.frombuffer(raw, dtype="<f8").reshape(-1, 4).astype(np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):  # any bytes: huge values are inf
+            as_f64 = np.frombuffer(raw, dtype="<f8").reshape(-1, 4).astype(np.float32)
         if scan_problem(as_f64) is None:
             return "; it reads as a plausible scan of float64 values: write it as float32"
     if len(raw) % 12 == 0:
