@@ -3,7 +3,10 @@
 :func:`prepare_datasets` is what training calls: :func:`resolve_data` (real KITTI, or the
 synthetic scenes generated once), :func:`make_splits` (frame-level train / val / test),
 ``occjax.preprocess.preprocess_frames`` per split (cached) and
-``occjax.input_pipeline.model_inputs`` for ``config.input``.
+``occjax.input_pipeline.model_inputs`` for ``config.input``. ``data.mix_roots`` adds KITTI
+roots (each split on its own; the training set a ``MixedObjects`` with ``data.mix_share`` of
+every batch from them), ``data.folds`` / ``data.fold`` make grouped cross-validation splits of
+the KITTI roots (``occjax.folds``).
 
 With several processes (``jax.distributed``) each preprocesses only its share of the frames:
 see ``occjax.parallel``.

@@ -13,7 +13,9 @@ What :func:`train_and_evaluate` does, in order:
    data resolves to another root or frame list than the one ``config.json`` pins stops with an
    error before preprocessing. The batch size is checked against the training objects.
 3. model (``occjax.models``, by ``model.name``), optimiser (Adam, step-decayed learning rate),
-   train state, device mesh, jitted steps.
+   train state, device mesh, jitted steps. With ``train.init_from`` the parameters and batch
+   statistics are those of that run's best checkpoint (:func:`init_from_checkpoint`: same
+   input and model, else InitFromMismatch); ``train.freeze`` keeps parameters by name prefix.
 4. every check has passed: ``config.json`` (the config and its data pin) is written; nothing
    of the run is written before (a start that fails its checks leaves no trace).
    Checkpoints (``occjax.checkpoints``): the latest epoch is restored and the run continues
