@@ -326,16 +326,17 @@ def plot_occlusion(syn: Sequence[ObjectOcclusion], real: Sequence[ObjectOcclusio
                 ax = axes[i, j]
                 q = _values(_in_band(real, c, band), name)
                 s = _values(_in_band(syn, c, band), name)
-                data = [q if len(q) else [np.nan], s if len(s) else [np.nan]]
-                parts = ax.violinplot(data, positions=[0, 1], showmedians=True) \
-                    if len(q) > 1 and len(s) > 1 else None
-                if parts is not None:
-                    for body, colour in zip(parts["bodies"], ("k", "C0"), strict=True):
-                        body.set_facecolor(colour)
+                for pos, values, colour in ((0, q, "k"), (1, s, "C0")):
+                    if len(values) > 1:  # a violin per side that has a distribution
+                        parts = ax.violinplot([values], positions=[pos], showmedians=True)
+                        parts["bodies"][0].set_facecolor(colour)
                 ax.scatter(np.zeros(len(q)) + np.random.default_rng(0).uniform(-.1, .1, len(q)),
                            q, s=4, c="k")
                 ax.set_xticks([0, 1], [f"real {len(q)}", f"syn {len(s)}"], fontsize=7)
                 ax.set_title(f"{c} {band_name(band)} m", fontsize=8)
+                ax.set_xlim(-0.6, 1.6)
+                if not name.startswith("log_"):
+                    ax.set_ylim(-0.02, 1.02)  # shares
                 ax.tick_params(axis="y", labelsize=7)
         paths.append(_save(fig, out_dir / f"occlusion_{name}.png"))
     for src in ("self", "obstacle"):
