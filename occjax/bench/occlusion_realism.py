@@ -35,9 +35,14 @@ from occjax.data.classes import CLASSES_7
 
 BANDS = ((0.0, 20.0), (20.0, 40.0), (40.0, 90.0))  # horizontal distance, m
 MIN_JUDGED = 10  # real (and synthetic) objects a cell needs to be judged
+# The two-sample KS 5 % critical value for 30 against 30 objects (1.36 sqrt(2 / 30)): about the
+# independent objects a judged real cell holds (consecutive scans repeat objects), so a larger KS
+# is a difference these real frames can show.
 KS_TOLERANCE = 0.35
 
-# quantity -> (what it is, tolerance of |median real - median synthetic| in its unit)
+# quantity -> (what it is, tolerance of |median real - median synthetic| in its unit): 0.1 of the
+# box for shares and positions, 0.2 in log10 (a factor 1.6) for counts, 0.3 for the obstacle
+# count, which varies most from scene to scene
 QUANTITIES = {
     "log_measured": ("log10(1 + measured points)", 0.20),
     "log_obstacle": ("log10(1 + obstacle-occluded points)", 0.30),
