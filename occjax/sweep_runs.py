@@ -2,7 +2,7 @@
 ``occjax.sweep_summary`` (which reads them) both need.
 
 A run is one ``python -m occjax.train`` of a config and seed in its workdir; it is finished once
-its ``results.json`` exists. Its evaluation on a real KITTI folder is cached as
+its ``results.json`` holds its test results. Its evaluation on a real KITTI folder is cached as
 ``<workdir>/eval_<folder name>-<8 hex digits of its path>.json``.
 """
 
@@ -23,12 +23,28 @@ class Run:
 
     @property
     def finished(self) -> bool:
-        return (self.workdir / "results.json").is_file()
+        """The run has a complete results.json (a damaged one, e.g. cut short or ``{}``, does
+        not count: the run is trained again, which resumes from its checkpoints and rewrites
+        it)."""
+        return results_problem(self.workdir / "results.json") is None
 
     @property
     def label(self) -> str:
         """The run's group (seeds apart): ``<config>`` or ``<model>/<config>``."""
         return self.config if self.model is None else f"{self.model}/{self.config}"
+
+
+def results_problem(path: Path) -> str | None:
+    """Why ``path`` is not a finished run's results.json (None when it is one)."""
+    if not path.is_file():
+        return "missing"
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        return f"unreadable ({err})"
+    if not isinstance(data, dict) or not isinstance(data.get("test"), dict):
+        return "no test results in it"
+    return None
 
 
 def eval_name(root) -> str:
