@@ -127,7 +127,7 @@ def ray_box_position(points: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, n
 def default_settings():
     """The default preset's FrameSettings (configs/kitti7_occ.py), as training preprocesses."""
     from occjax.config import load_config
-    from occjax.datasets import frame_settings
+    from occjax.settings import frame_settings
 
     return frame_settings(load_config("kitti7_occ"))
 
