@@ -35,9 +35,14 @@ from occjax.data.classes import CLASSES_7
 
 BANDS = ((0.0, 20.0), (20.0, 40.0), (40.0, 90.0))  # horizontal distance, m
 MIN_JUDGED = 10  # real (and synthetic) objects a cell needs to be judged
+# The two-sample KS 5 % critical value for 30 against 30 objects (1.36 sqrt(2 / 30)): about the
+# independent objects a judged real cell holds (consecutive scans repeat objects), so a larger KS
+# is a difference these real frames can show.
 KS_TOLERANCE = 0.35
 
-# quantity -> (what it is, tolerance of |median real - median synthetic| in its unit)
+# quantity -> (what it is, tolerance of |median real - median synthetic| in its unit): 0.1 of the
+# box for shares and positions, 0.2 in log10 (a factor 1.6) for counts, 0.3 for the obstacle
+# count, which varies most from scene to scene
 QUANTITIES = {
     "log_measured": ("log10(1 + measured points)", 0.20),
     "log_obstacle": ("log10(1 + obstacle-occluded points)", 0.30),
@@ -122,7 +127,7 @@ def ray_box_position(points: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, n
 def default_settings():
     """The default preset's FrameSettings (configs/kitti7_occ.py), as training preprocesses."""
     from occjax.config import load_config
-    from occjax.datasets import frame_settings
+    from occjax.settings import frame_settings
 
     return frame_settings(load_config("kitti7_occ"))
 
@@ -326,16 +331,17 @@ def plot_occlusion(syn: Sequence[ObjectOcclusion], real: Sequence[ObjectOcclusio
                 ax = axes[i, j]
                 q = _values(_in_band(real, c, band), name)
                 s = _values(_in_band(syn, c, band), name)
-                data = [q if len(q) else [np.nan], s if len(s) else [np.nan]]
-                parts = ax.violinplot(data, positions=[0, 1], showmedians=True) \
-                    if len(q) > 1 and len(s) > 1 else None
-                if parts is not None:
-                    for body, colour in zip(parts["bodies"], ("k", "C0"), strict=True):
-                        body.set_facecolor(colour)
+                for pos, values, colour in ((0, q, "k"), (1, s, "C0")):
+                    if len(values) > 1:  # a violin per side that has a distribution
+                        parts = ax.violinplot([values], positions=[pos], showmedians=True)
+                        parts["bodies"][0].set_facecolor(colour)
                 ax.scatter(np.zeros(len(q)) + np.random.default_rng(0).uniform(-.1, .1, len(q)),
                            q, s=4, c="k")
                 ax.set_xticks([0, 1], [f"real {len(q)}", f"syn {len(s)}"], fontsize=7)
                 ax.set_title(f"{c} {band_name(band)} m", fontsize=8)
+                ax.set_xlim(-0.6, 1.6)
+                if not name.startswith("log_"):
+                    ax.set_ylim(-0.02, 1.02)  # shares
                 ax.tick_params(axis="y", labelsize=7)
         paths.append(_save(fig, out_dir / f"occlusion_{name}.png"))
     for src in ("self", "obstacle"):
