@@ -13,8 +13,9 @@ import pytest
 from occjax.bench import quality as q
 from occjax.ground import PlaneGround
 from occjax.synthetic import SceneConfig, SensorConfig, write_frame_data
+from occjax.synthetic import layout as ly
 from occjax.synthetic import raycast as rc
-from occjax.synthetic import scene as sc
+from occjax.synthetic import render as rd
 from occjax.synthetic import shapes as sh
 from occjax.synthetic import terrain as tr
 
@@ -40,7 +41,7 @@ def test_precision_and_chance_of_an_l_shaped_solid():
     added = np.array([[0.5, 0, 0.5], [-0.5, 0, 0.5], [0.5, 0, -0.5], [0.9, 0.9, 0.9]])
     assert q.solid_precision_count(added, inside) == 2
     box = np.array([0.0, 0, 0, 2, 2, 2, 0.3])  # turned: the test points rotate with it
-    rot = sc._rot_z(0.3)
+    rot = ly.rot_z(0.3)
     lower_t = rc.transform(rc.POLY, lower, rot, np.zeros(3))
     back_t = rc.transform(rc.POLY, back, rot, np.zeros(3))
 
@@ -102,13 +103,13 @@ def _scene(root, fid, solid: bool):
             sh.box((0.9, 0, 0.75), (0.2, 2, 1.5), 0.5),
             sh.box((-0.95, 0.95, 0.75), (0.1, 0.1, 1.5), 0.5),
         ]
-    obj = sc.Placed(
+    obj = ly.Placed(
         sh.make_shape("Misc", "test", parts), np.pi, np.array([12.0, 0.0, ground]), "test"
     )
-    wall = sc.Placed(
+    wall = ly.Placed(
         sh.wall(2.0, 0.3, 3.0, 0.4, dropout=0.0), np.pi / 2, np.array([8.1, -0.5, ground]), "wall"
     )
-    data = sc.render_placed(
+    data = rd.render_placed(
         np.random.default_rng(0), _exact_sensor(), _flat_terrain(), [obj], [wall]
     )
     write_frame_data(root, fid, data)

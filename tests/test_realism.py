@@ -74,11 +74,11 @@ def test_cells_judge_only_with_enough_real_objects_and_flag_mismatch():
 def test_dataset_constants_have_one_home():
     from occjax import sweep_summary
     from occjax.bench import realism
-    from occjax.synthetic import scene
+    from occjax.synthetic import settings as scene_settings
 
     assert sum(classes.PAPER_TEST_SHARES.values()) == pytest.approx(1.0)
-    assert dict(scene.PAPER_CLASS_SHARES) is not classes.PAPER_TEST_SHARES
-    assert dict(scene.PAPER_CLASS_SHARES) == classes.PAPER_TEST_SHARES
+    assert dict(scene_settings.PAPER_CLASS_SHARES) is not classes.PAPER_TEST_SHARES
+    assert dict(scene_settings.PAPER_CLASS_SHARES) == classes.PAPER_TEST_SHARES
     assert sweep_summary.PAPER_TEST_SHARES is classes.PAPER_TEST_SHARES
     assert realism.REFERENCE_SIZE_MEANS["kitti"] is classes.KITTI_SIZE_MEANS
     for c, h, w, l in classes.KITTI_SIZE_STATS:

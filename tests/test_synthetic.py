@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from occjax.data import build_index, labels_to_boxes, load_frame, points_in_boxes
+from occjax.data.classes import CLASSES_7
 from occjax.data.kitti import KittiFormatError
 from occjax.synthetic import (
     CLUTTER_ID,
@@ -23,8 +24,11 @@ from occjax.synthetic import (
     read_manifest,
     render_frame,
 )
+from occjax.synthetic import labels as lb
+from occjax.synthetic import layout as ly
+from occjax.synthetic import objects as ob
 from occjax.synthetic import raycast as rc
-from occjax.synthetic import scene as sc
+from occjax.synthetic import settings as st
 from occjax.synthetic import terrain as tr
 
 SEED = 7
@@ -114,12 +118,12 @@ def test_intersections_match_brute_force_march():
             rc.transform(
                 rc.POLY,
                 rc.poly(rc.box_planes((0, 0, 0), (3, 1.5, 1))),
-                sc._rot_z(0.7),
+                ly.rot_z(0.7),
                 (12, 3, 0.5),
             ),
         ),
         (rc.CYLINDER, rc.cylinder((10, -2, 0.3), (0.3, 1, 0.2), 0.6, 1.2)),
-        (rc.ELLIPSOID, rc.ellipsoid((9, 1, -0.5), (1.5, 0.7, 0.4), sc._rot_z(-0.4))),
+        (rc.ELLIPSOID, rc.ellipsoid((9, 1, -0.5), (1.5, 0.7, 0.4), ly.rot_z(-0.4))),
     ]
     for kind, row in prims:
         box = rc.bounds(kind, row)
@@ -165,7 +169,7 @@ def test_scene_cast_equals_nearest_over_all_primitives():
 
 def test_terrain_cast_against_march():
     cfg = SceneConfig()
-    street = sc.sample_street(np.random.default_rng(3), cfg)
+    street = ly.sample_street(np.random.default_rng(3), cfg)
     grid = rc.make_ray_grid(cfg.sensor.elevations(), 3.0)
     t = tr.cast_terrain(street.terrain, grid, 80.0)
     assert tr.terrain_height(street.terrain, 0.0, 0.0) == pytest.approx(-cfg.sensor.height)
@@ -241,7 +245,7 @@ def test_layout_manifest_and_loader_round_trip(root):
             : len(recs)
         ].tolist()
         assert len(gt["point_object"]) == len(frame.points)
-        np.testing.assert_allclose(frame.calib.P2, sc.KITTI_P2)
+        np.testing.assert_allclose(frame.calib.P2, lb.KITTI_P2)
 
 
 def test_every_label_field_is_kitti_like(root):
@@ -341,8 +345,8 @@ def test_boxes_are_tight_and_contain_the_object_hits(root):
                 moved = rc.transform(
                     int(gt["prim_kind"][p]),
                     gt["prim_params"][p],
-                    sc._rot_z(-b[6]),
-                    -sc._rot_z(-b[6]) @ b[:3],
+                    ly.rot_z(-b[6]),
+                    -ly.rot_z(-b[6]) @ b[:3],
                 )
                 local.append(rc.bounds(int(gt["prim_kind"][p]), moved))
             local = np.array(local)
@@ -508,7 +512,7 @@ def _built(cls, n, seed=0):
     cfg = SceneConfig()
     out = []
     for _ in range(n):
-        h, w, l = sc.sample_size(rng, cfg, cls)
+        h, w, l = ob.sample_size(rng, cfg, cls)
         out.append(((l, w, h), sh.CLASS_BUILDERS[cls](rng, h, w, l)))
     return out
 
@@ -568,14 +572,14 @@ def test_variants_follow_the_size_and_have_glass():
 
 def test_cross_street_clears_the_clutter_and_the_curbs():
     cfg = dataclasses.replace(SceneConfig(), crossing_probability=1.0)
-    street = sc.sample_street(np.random.default_rng(5), cfg)
+    street = ly.sample_street(np.random.default_rng(5), cfg)
     t = tr.unpack(street.terrain)
     assert t.crossing_half_width > 0
-    gap = sc.crossing_gap(street)
+    gap = ly.crossing_gap(street)
     corners = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], float) / 2
-    for p in sc.sample_clutter(np.random.default_rng(6), cfg, street):
-        b = sc.placed_box(p)
-        xy = b[:2] + (corners * b[3:5]) @ sc._rot_z(b[6])[:2, :2].T
+    for p in ly.sample_clutter(np.random.default_rng(6), cfg, street):
+        b = ly.placed_box(p)
+        xy = b[:2] + (corners * b[3:5]) @ ly.rot_z(b[6])[:2, :2].T
         s_c, _ = tr.road_coordinates(street.terrain, xy[:, 0], xy[:, 1])
         if p.zone in ("facade", "hedge", "fence"):  # rows stop at the cross street
             assert s_c.max() <= gap[0] + 0.05 or s_c.min() >= gap[1] - 0.05, p.zone
@@ -605,7 +609,7 @@ def test_cross_street_clears_the_clutter_and_the_curbs():
 
 def test_crossing_vehicles_are_placed_across_the_road():
     shares = tuple((c, 1.0 if c == "Car" else 0.0) for c, _ in SceneConfig().class_shares)
-    zones = tuple((c, (("cross", 1.0),) if c == "Car" else z) for c, z in sc.CLASS_ZONES)
+    zones = tuple((c, (("cross", 1.0),) if c == "Car" else z) for c, z in st.CLASS_ZONES)
     cfg = dataclasses.replace(
         SceneConfig(),
         class_shares=shares,
@@ -644,7 +648,7 @@ def test_realism_bench_on_the_synthetic_and_real_frames(root, kitti_root, tmp_pa
     from occjax.bench import realism
 
     syn = realism.object_stats(root)
-    assert len(syn) > 30 and {r.cls for r in syn} <= set(sc.CLASSES_7)
+    assert len(syn) > 30 and {r.cls for r in syn} <= set(CLASSES_7)
     # the synthetic objects against themselves: no shift, no tail, sizes within the box
     rep = realism.compare(syn, syn)
     car = rep["classes"]["Car"]

@@ -11,8 +11,11 @@ seven classes built from primitives, ray cast analytically as a Velodyne HDL-64E
 or ``python -m occjax.synthetic --out data/synthetic --frames 500 --seed 0``.
 
 Modules: :mod:`.raycast` (primitives, ray grid, casting), :mod:`.terrain` (ground height field),
-:mod:`.shapes` (class shapes and clutter), :mod:`.scene` (settings, layout, rendering, labels),
-:mod:`.generate` (files, manifest, ground truth, CLI).
+:mod:`.shapes` (class shapes and clutter), :mod:`.settings` (sensor and scene settings),
+:mod:`.layout` (street, ground, clutter), :mod:`.objects` (labelled objects' classes, sizes and
+places), :mod:`.labels` (calibration, KITTI labels), :mod:`.render` (scan, labels and ground truth
+of placed shapes), :mod:`.scene` (one frame from seed, index and settings), :mod:`.generate`
+(files, manifest, ground truth, CLI).
 """
 
 from occjax.synthetic.generate import (
@@ -27,17 +30,10 @@ from occjax.synthetic.generate import (
     write_frame,
     write_frame_data,
 )
-from occjax.synthetic.scene import (
-    CLUTTER_ID,
-    GENERATOR_VERSION,
-    GROUND_ID,
-    FrameData,
-    SceneConfig,
-    SensorConfig,
-    kitti_calib,
-    occlusion_level,
-    render_frame,
-)
+from occjax.synthetic.labels import kitti_calib, occlusion_level
+from occjax.synthetic.render import CLUTTER_ID, GROUND_ID, FrameData
+from occjax.synthetic.scene import render_frame
+from occjax.synthetic.settings import GENERATOR_VERSION, SceneConfig, SensorConfig
 from occjax.synthetic.terrain import terrain_height
 
 __all__ = [

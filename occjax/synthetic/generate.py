@@ -41,13 +41,9 @@ from occjax.data.splits import write_split_file
 from occjax.files import atomic_write_bytes, atomic_write_json
 from occjax.synthetic import raycast as rc
 from occjax.synthetic import terrain as tr
-from occjax.synthetic.scene import (
-    GENERATOR_VERSION,
-    FrameData,
-    SceneConfig,
-    frame_rng,
-    render_frame,
-)
+from occjax.synthetic.render import FrameData
+from occjax.synthetic.scene import frame_rng, render_frame
+from occjax.synthetic.settings import GENERATOR_VERSION, SceneConfig
 
 MANIFEST_NAME = "synthetic_manifest.json"
 DEFAULT_CONFIG = SceneConfig()
