@@ -14,7 +14,7 @@ from occjax.bench import quality as q
 from occjax.ground import PlaneGround
 from occjax.synthetic import SceneConfig, SensorConfig, write_frame_data
 from occjax.synthetic import layout as ly
-from occjax.synthetic import raycast as rc
+from occjax.synthetic import primitives as pr
 from occjax.synthetic import render as rd
 from occjax.synthetic import shapes as sh
 from occjax.synthetic import terrain as tr
@@ -32,21 +32,21 @@ def test_recall_counts_points_within_one_step():
 
 def test_precision_and_chance_of_an_l_shaped_solid():
     # box 2 x 2 x 2 at the origin; solid = the box minus its top-front quarter (x > 0, z > 0)
-    lower = rc.poly(rc.box_planes((0, 0, -0.5), (2, 2, 1)))
-    back = rc.poly(rc.box_planes((-0.5, 0, 0.5), (1, 2, 1)))
+    lower = pr.poly(pr.box_planes((0, 0, -0.5), (2, 2, 1)))
+    back = pr.poly(pr.box_planes((-0.5, 0, 0.5), (1, 2, 1)))
 
     def inside(p):
-        return rc.inside(rc.POLY, lower, p) | rc.inside(rc.POLY, back, p)
+        return pr.inside(pr.POLY, lower, p) | pr.inside(pr.POLY, back, p)
 
     added = np.array([[0.5, 0, 0.5], [-0.5, 0, 0.5], [0.5, 0, -0.5], [0.9, 0.9, 0.9]])
     assert q.solid_precision_count(added, inside) == 2
     box = np.array([0.0, 0, 0, 2, 2, 2, 0.3])  # turned: the test points rotate with it
     rot = ly.rot_z(0.3)
-    lower_t = rc.transform(rc.POLY, lower, rot, np.zeros(3))
-    back_t = rc.transform(rc.POLY, back, rot, np.zeros(3))
+    lower_t = pr.transform(pr.POLY, lower, rot, np.zeros(3))
+    back_t = pr.transform(pr.POLY, back, rot, np.zeros(3))
 
     def inside_t(p):
-        return rc.inside(rc.POLY, lower_t, p) | rc.inside(rc.POLY, back_t, p)
+        return pr.inside(pr.POLY, lower_t, p) | pr.inside(pr.POLY, back_t, p)
 
     chance = q.chance_precision(box, inside_t, np.random.default_rng(0), samples=20000)
     assert chance == pytest.approx(0.75, abs=0.015)

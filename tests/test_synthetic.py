@@ -27,6 +27,7 @@ from occjax.synthetic import (
 from occjax.synthetic import labels as lb
 from occjax.synthetic import layout as ly
 from occjax.synthetic import objects as ob
+from occjax.synthetic import primitives as pr
 from occjax.synthetic import raycast as rc
 from occjax.synthetic import settings as st
 from occjax.synthetic import terrain as tr
@@ -51,9 +52,9 @@ def _dirs(*vs):
 
 
 def test_box_hand_computed():
-    row = rc.poly(rc.box_planes((5, 0, 0), (2, 2, 2)))
-    t = rc.intersect(
-        rc.POLY, row, _dirs((1, 0, 0), (5, 1, 0), (0, 1, 0), (-1, 0, 0), (4, 0.999, 0))
+    row = pr.poly(pr.box_planes((5, 0, 0), (2, 2, 2)))
+    t = pr.intersect(
+        pr.POLY, row, _dirs((1, 0, 0), (5, 1, 0), (0, 1, 0), (-1, 0, 0), (4, 0.999, 0))
     )
     # along +x: enters the face x=4; towards the corner edge (4..6, 1): enters x=4 at y=0.8
     assert t[0] == pytest.approx(4.0)
@@ -62,41 +63,41 @@ def test_box_hand_computed():
     assert t[4] == pytest.approx(np.hypot(4, 0.999))
     # the corner cut off by x + y <= 5.5, seen from (8, 3, 0) along (-1, -1, 0): the ray passes the
     # corner (6, 1) (cut away) and enters the cut face at s = 2.75 steps: (5.25, 0.25, 0)
-    planes = np.vstack([rc.box_planes((5, 0, 0), (2, 2, 2)), [[1, 1, 0, 5.5]]])
-    cut = rc.poly(planes)
-    t = rc.intersect(rc.POLY, cut, _dirs((-1, -1, 0)), origin=(8, 3, 0))
+    planes = np.vstack([pr.box_planes((5, 0, 0), (2, 2, 2)), [[1, 1, 0, 5.5]]])
+    cut = pr.poly(planes)
+    t = pr.intersect(pr.POLY, cut, _dirs((-1, -1, 0)), origin=(8, 3, 0))
     assert t[0] == pytest.approx(2.75 * np.sqrt(2))
-    n = rc.normals(rc.POLY, cut, np.array([[5.25, 0.25, 0.0]]))
+    n = pr.normals(pr.POLY, cut, np.array([[5.25, 0.25, 0.0]]))
     np.testing.assert_allclose(n[0], [1 / np.sqrt(2), 1 / np.sqrt(2), 0], atol=1e-9)
-    verts = rc.poly_vertices(cut)
+    verts = pr.poly_vertices(cut)
     assert len(verts) == 10 and np.all(verts[:, 0] + verts[:, 1] <= 5.5 + 1e-9)
 
 
 def test_cylinder_and_ellipsoid_hand_computed():
-    vertical = rc.cylinder((10, 0, 0), (0, 0, 1), 1.0, 2.0)
-    t = rc.intersect(rc.CYLINDER, vertical, _dirs((1, 0, 0), (10, 0, 3), (10, 0, 1.5), (0, 1, 0)))
+    vertical = pr.cylinder((10, 0, 0), (0, 0, 1), 1.0, 2.0)
+    t = pr.intersect(pr.CYLINDER, vertical, _dirs((1, 0, 0), (10, 0, 3), (10, 0, 1.5), (0, 1, 0)))
     assert t[0] == pytest.approx(9.0)
     assert np.isinf(t[1])  # passes above the top cap (z = 2 at x = 10 would need z <= 2 inside)
     # towards (10, 0, 1.5): side x = 9 reached at z = 1.35 (inside |z| <= 2)
     assert t[2] == pytest.approx(np.linalg.norm([9, 0, 1.35]))
     assert np.isinf(t[3])
-    below = rc.cylinder((0, 0, -5), (0, 0, 1), 2.0, 1.0)  # top cap at z = -4
-    t = rc.intersect(rc.CYLINDER, below, _dirs((0, 0, -1), (1, 0, -4)))
+    below = pr.cylinder((0, 0, -5), (0, 0, 1), 2.0, 1.0)  # top cap at z = -4
+    t = pr.intersect(pr.CYLINDER, below, _dirs((0, 0, -1), (1, 0, -4)))
     assert t[0] == pytest.approx(4.0)
     assert t[1] == pytest.approx(np.hypot(1, 4))  # cap point (1, 0, -4), radius 1 < 2
-    n = rc.normals(rc.CYLINDER, below, np.array([[1.0, 0, -4]]))
+    n = pr.normals(pr.CYLINDER, below, np.array([[1.0, 0, -4]]))
     np.testing.assert_allclose(n[0], [0, 0, 1], atol=1e-9)
-    sphere = rc.ellipsoid((0, 5, 0), (1, 1, 1))
-    t = rc.intersect(rc.ELLIPSOID, sphere, _dirs((0, 1, 0), (1, 5, 0), (1.2, 5, 0)))
+    sphere = pr.ellipsoid((0, 5, 0), (1, 1, 1))
+    t = pr.intersect(pr.ELLIPSOID, sphere, _dirs((0, 1, 0), (1, 5, 0), (1.2, 5, 0)))
     assert t[0] == pytest.approx(4.0)
     # towards (1, 5, 0) the ray passes 5 / sqrt(26) < 1 from the centre: t = d.c - sqrt(1 - dist^2)
     assert t[1] == pytest.approx(25 / np.sqrt(26) - np.sqrt(1 - 25 / 26))
     assert np.isinf(t[2])  # passes 6 / sqrt(26.44) > 1 from the centre
     # ellipsoid with semi-axes 2 (along world y after a 90 deg turn), 1, 1 centred at (0, 5, 0)
     rot = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
-    ell = rc.ellipsoid((0, 5, 0), (2, 1, 1), rot)
-    assert rc.intersect(rc.ELLIPSOID, ell, _dirs((0, 1, 0)))[0] == pytest.approx(3.0)
-    np.testing.assert_allclose(rc.bounds(rc.ELLIPSOID, ell), [[-1, 3, -1], [1, 7, 1]], atol=1e-12)
+    ell = pr.ellipsoid((0, 5, 0), (2, 1, 1), rot)
+    assert pr.intersect(pr.ELLIPSOID, ell, _dirs((0, 1, 0)))[0] == pytest.approx(3.0)
+    np.testing.assert_allclose(pr.bounds(pr.ELLIPSOID, ell), [[-1, 3, -1], [1, 7, 1]], atol=1e-12)
 
 
 def _brute_first_hit(kind, row, dirs, t_max=40.0, step=2e-3):
@@ -104,7 +105,7 @@ def _brute_first_hit(kind, row, dirs, t_max=40.0, step=2e-3):
     ts = np.arange(step, t_max, step)
     out = np.full(len(dirs), np.inf)
     for i, d in enumerate(dirs):
-        inside = rc.inside(kind, row, ts[:, None] * d[None])
+        inside = pr.inside(kind, row, ts[:, None] * d[None])
         if inside.any():
             out[i] = ts[np.argmax(inside)]
     return out
@@ -114,22 +115,22 @@ def test_intersections_match_brute_force_march():
     rng = np.random.default_rng(0)
     prims = [
         (
-            rc.POLY,
-            rc.transform(
-                rc.POLY,
-                rc.poly(rc.box_planes((0, 0, 0), (3, 1.5, 1))),
+            pr.POLY,
+            pr.transform(
+                pr.POLY,
+                pr.poly(pr.box_planes((0, 0, 0), (3, 1.5, 1))),
                 ly.rot_z(0.7),
                 (12, 3, 0.5),
             ),
         ),
-        (rc.CYLINDER, rc.cylinder((10, -2, 0.3), (0.3, 1, 0.2), 0.6, 1.2)),
-        (rc.ELLIPSOID, rc.ellipsoid((9, 1, -0.5), (1.5, 0.7, 0.4), ly.rot_z(-0.4))),
+        (pr.CYLINDER, pr.cylinder((10, -2, 0.3), (0.3, 1, 0.2), 0.6, 1.2)),
+        (pr.ELLIPSOID, pr.ellipsoid((9, 1, -0.5), (1.5, 0.7, 0.4), ly.rot_z(-0.4))),
     ]
     for kind, row in prims:
-        box = rc.bounds(kind, row)
+        box = pr.bounds(kind, row)
         target = rng.uniform(box[0] - 0.3, box[1] + 0.3, (60, 3))
         dirs = target / np.linalg.norm(target, axis=1, keepdims=True)
-        t = rc.intersect(kind, row, dirs)
+        t = pr.intersect(kind, row, dirs)
         ref = _brute_first_hit(kind, row, dirs)
         assert (
             np.array_equal(np.isfinite(t), np.isfinite(ref))
@@ -140,19 +141,19 @@ def test_intersections_match_brute_force_march():
         np.testing.assert_allclose(t[both], ref[both], atol=3e-3)
         # a hit point lies on the surface: just inside beyond it, outside before it
         p = dirs[both] * t[both][:, None]
-        assert rc.inside(kind, row, p, margin=1e-6).all()
+        assert pr.inside(kind, row, p, margin=1e-6).all()
 
 
 def test_scene_cast_equals_nearest_over_all_primitives():
     """The windowed z-buffer equals a plain nearest hit over every primitive, ray by ray."""
     grid = rc.make_ray_grid(np.linspace(-20, 2, 12), 2.0)
-    kinds = np.array([rc.POLY, rc.CYLINDER, rc.ELLIPSOID, rc.POLY], np.int8)
+    kinds = np.array([pr.POLY, pr.CYLINDER, pr.ELLIPSOID, pr.POLY], np.int8)
     rows = np.stack(
         [
-            rc.poly(rc.box_planes((6, 1, -1), (2, 2, 1.5))),
-            rc.cylinder((9, 0, -1), (0, 0, 1), 0.5, 1.0),
-            rc.ellipsoid((-7, -3, 0), (1, 2, 1)),
-            rc.poly(rc.box_planes((0, 0, -2.2), (8, 8, 0.4))),  # around the z axis: every column
+            pr.poly(pr.box_planes((6, 1, -1), (2, 2, 1.5))),
+            pr.cylinder((9, 0, -1), (0, 0, 1), 0.5, 1.0),
+            pr.ellipsoid((-7, -3, 0), (1, 2, 1)),
+            pr.poly(pr.box_planes((0, 0, -2.2), (8, 8, 0.4))),  # around the z axis: every column
         ]
     )
     groups = np.array([0, 0, -2, 1])
@@ -342,13 +343,13 @@ def test_boxes_are_tight_and_contain_the_object_hits(root):
             prims = gt.object_primitives(k)
             local = []
             for p in prims:
-                moved = rc.transform(
+                moved = pr.transform(
                     int(gt["prim_kind"][p]),
                     gt["prim_params"][p],
                     ly.rot_z(-b[6]),
                     -ly.rot_z(-b[6]) @ b[:3],
                 )
-                local.append(rc.bounds(int(gt["prim_kind"][p]), moved))
+                local.append(pr.bounds(int(gt["prim_kind"][p]), moved))
             local = np.array(local)
             np.testing.assert_allclose(local[:, 0].min(0), -b[3:6] / 2, atol=1e-6)
             np.testing.assert_allclose(local[:, 1].max(0), b[3:6] / 2, atol=1e-6)
@@ -376,8 +377,8 @@ def _reference_visibility(gt, k, cfg):
     """Fine-ray visibility of object k against every primitive (no culling), dense ground march."""
     members = gt.object_primitives(k)
     kinds, params = gt["prim_kind"], gt["prim_params"]
-    lo = np.min([rc.bounds(int(kinds[i]), params[i])[0] for i in members], 0)
-    hi = np.max([rc.bounds(int(kinds[i]), params[i])[1] for i in members], 0)
+    lo = np.min([pr.bounds(int(kinds[i]), params[i])[0] for i in members], 0)
+    hi = np.max([pr.bounds(int(kinds[i]), params[i])[1] for i in members], 0)
     dirs = rc.interval_rays(rc.angular_interval(np.stack([lo, hi])), *cfg.visibility_rays)
     t_obj, _ = rc.nearest_hit(kinds[members], params[members], dirs)
     others = np.setdiff1d(np.arange(len(kinds)), members)
@@ -564,7 +565,7 @@ def test_variants_follow_the_size_and_have_glass():
     ):
         glass = np.flatnonzero(np.isclose(shape.dropout, drop))
         assert len(glass), shape.subtype
-        lows = [rc.bounds(int(shape.kinds[i]), shape.rows[i])[0, 2] for i in glass]
+        lows = [pr.bounds(int(shape.kinds[i]), shape.rows[i])[0, 2] for i in glass]
         assert min(lows) > 0.3 * shape.hi[2]
     misc = {sh.misc(rng, 1.9, 1.5, 3.6).subtype for _ in range(200)}
     assert misc == set(sh.MISC_VARIANTS)
@@ -663,8 +664,15 @@ def test_realism_bench_on_the_synthetic_and_real_frames(root, kitti_root, tmp_pa
     assert fit["b"] == pytest.approx(-2.0) and fit["a"] == pytest.approx(np.log10(4e4))
     assert (
         realism.main(
-            ["--synthetic", str(root), "--kitti", str(kitti_root), "--plot", str(tmp_path),
-             "--no-occlusion"]
+            [
+                "--synthetic",
+                str(root),
+                "--kitti",
+                str(kitti_root),
+                "--plot",
+                str(tmp_path),
+                "--no-occlusion",
+            ]
         )
         == 0
     )
@@ -677,8 +685,11 @@ def test_realism_bench_on_the_synthetic_and_real_frames(root, kitti_root, tmp_pa
         "realism_sizes.png",
     ]
     # (the occlusion statistics, slow, are tested in tests/test_realism.py)
-    assert realism.main(
-        ["--synthetic", str(root), "--kitti", str(kitti_root), "--json", "--no-occlusion"]
-    ) == 0
+    assert (
+        realism.main(
+            ["--synthetic", str(root), "--kitti", str(kitti_root), "--json", "--no-occlusion"]
+        )
+        == 0
+    )
     rep = json.loads(capsys.readouterr().out)
     assert rep["real_objects"] == 65 and set(rep["transfer"]) == {"size", "knn"}

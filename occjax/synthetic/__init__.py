@@ -10,12 +10,12 @@ seven classes built from primitives, ray cast analytically as a Velodyne HDL-64E
 
 or ``python -m occjax.synthetic --out data/synthetic --frames 500 --seed 0``.
 
-Modules: :mod:`.raycast` (primitives, ray grid, casting), :mod:`.terrain` (ground height field),
-:mod:`.shapes` (class shapes and clutter), :mod:`.settings` (sensor and scene settings),
-:mod:`.layout` (street, ground, clutter), :mod:`.objects` (labelled objects' classes, sizes and
-places), :mod:`.labels` (calibration, KITTI labels), :mod:`.render` (scan, labels and ground truth
-of placed shapes), :mod:`.scene` (one frame from seed, index and settings), :mod:`.generate`
-(files, manifest, ground truth, CLI).
+Modules: :mod:`.primitives` (convex primitives), :mod:`.raycast` (ray grid, casting),
+:mod:`.terrain` (ground height field), :mod:`.shapes` (class shapes and clutter), :mod:`.settings`
+(sensor and scene settings), :mod:`.layout` (street, ground, clutter), :mod:`.objects` (labelled
+objects' classes, sizes and places), :mod:`.labels` (calibration, KITTI labels), :mod:`.render`
+(scan, labels and ground truth of placed shapes), :mod:`.scene` (one frame from seed, index and
+settings), :mod:`.generate` (files, manifest, ground truth, CLI).
 """
 
 from occjax.synthetic.generate import (

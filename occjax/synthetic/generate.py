@@ -39,7 +39,7 @@ from occjax.data.kitti import (
 )
 from occjax.data.splits import write_split_file
 from occjax.files import atomic_write_bytes, atomic_write_json
-from occjax.synthetic import raycast as rc
+from occjax.synthetic import primitives as pr
 from occjax.synthetic import terrain as tr
 from occjax.synthetic.render import FrameData
 from occjax.synthetic.scene import frame_rng, render_frame
@@ -278,7 +278,7 @@ class GroundTruth:
         pts = np.asarray(points, float)[:, :3]
         out = np.zeros(len(pts), bool)
         for p in self.object_primitives(object_id):
-            out |= rc.inside(int(self["prim_kind"][p]), self["prim_params"][p], pts, margin)
+            out |= pr.inside(int(self["prim_kind"][p]), self["prim_params"][p], pts, margin)
         return out
 
     def hidden_points(self, object_id: int) -> np.ndarray:

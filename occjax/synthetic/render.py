@@ -11,6 +11,7 @@ import numpy as np
 
 from occjax.data.classes import CLASSES_7
 from occjax.data.kitti import Calib, ObjectLabel
+from occjax.synthetic import primitives as pr
 from occjax.synthetic import raycast as rc
 from occjax.synthetic import terrain as tr
 from occjax.synthetic.labels import image_extent, kitti_calib, kitti_labels, occlusion_level
@@ -27,13 +28,13 @@ def _flatten(objects: list[Placed], clutter: list[Placed]):
         rot = rot_z(p.yaw)
         for k, r in zip(p.shape.kinds, p.shape.rows, strict=True):
             kinds.append(int(k))
-            rows.append(rc.transform(int(k), r, rot, p.position))
+            rows.append(pr.transform(int(k), r, rot, p.position))
             groups.append(gid)
         albedo.extend(p.shape.albedo)
         dropout.extend(p.shape.dropout)
     return (
         np.array(kinds, np.int8),
-        np.array(rows).reshape(-1, rc.PARAM_SIZE),
+        np.array(rows).reshape(-1, pr.PARAM_SIZE),
         np.array(albedo),
         np.array(dropout),
         np.array(groups, np.int32),
@@ -71,7 +72,7 @@ def object_visibility(
     """
     members = np.flatnonzero(groups == obj_id)
     if boxes is None:
-        boxes = rc.bounds_each(kinds, rows)
+        boxes = pr.bounds_each(kinds, rows)
     lo = boxes[members, 0].min(axis=0)
     hi = boxes[members, 1].max(axis=0)
     iv = rc.angular_interval(np.stack([lo, hi]))
@@ -134,7 +135,7 @@ def render_placed(
 
     boxes = np.array([placed_box(p) for p in objects]).reshape(-1, 7)
     kinds, rows, albedo, dropout, groups = _flatten(objects, clutter)
-    prim_boxes = rc.bounds_each(kinds, rows)
+    prim_boxes = pr.bounds_each(kinds, rows)
     intervals = rc.angular_intervals(prim_boxes)
     fine = np.array(
         [
@@ -201,7 +202,7 @@ def render_placed(
         if p_id < 0:
             continue
         m = order_p[a0:a1]
-        normal[m] = rc.normals(int(kinds[p_id]), rows[p_id], pts[m])
+        normal[m] = pr.normals(int(kinds[p_id]), rows[p_id], pts[m])
     alb[~on_ground] = albedo[prim[~on_ground]]
     drop[~on_ground] = dropout[prim[~on_ground]]
     cos_i = np.clip(np.abs(np.einsum("ij,ij->i", normal, dirs)), 1e-3, 1.0)

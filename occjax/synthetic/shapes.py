@@ -19,8 +19,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from occjax.synthetic import raycast as rc
-from occjax.synthetic.raycast import CYLINDER, ELLIPSOID, POLY
+from occjax.synthetic import primitives as pr
+from occjax.synthetic.primitives import CYLINDER, ELLIPSOID, POLY
 
 
 class Part(NamedTuple):
@@ -54,12 +54,12 @@ def make_shape(name: str, subtype: str, parts: list[Part], *, drop_to_ground: bo
     """Collects parts; ``drop_to_ground`` shifts the solid so that its lowest point is at z = 0."""
     kinds = np.array([p.kind for p in parts], np.int8)
     rows = np.stack([p.row for p in parts])
-    bb = rc.bounds_each(kinds, rows)
+    bb = pr.bounds_each(kinds, rows)
     lo, hi = bb[:, 0].min(0), bb[:, 1].max(0)
     if drop_to_ground and abs(lo[2]) > 1e-12:
         shift = np.array([0.0, 0.0, -lo[2]])
         rows = np.stack(
-            [rc.transform(int(k), r, np.eye(3), shift) for k, r in zip(kinds, rows, strict=True)]
+            [pr.transform(int(k), r, np.eye(3), shift) for k, r in zip(kinds, rows, strict=True)]
         )
         lo, hi = lo + shift, hi + shift
     return Shape(
@@ -78,7 +78,7 @@ def make_shape(name: str, subtype: str, parts: list[Part], *, drop_to_ground: bo
 
 
 def box(centre, size, albedo, dropout=0.0) -> Part:
-    return Part(POLY, rc.poly(rc.box_planes(centre, size)), albedo, dropout)
+    return Part(POLY, pr.poly(pr.box_planes(centre, size)), albedo, dropout)
 
 
 def prism(profile_xz, half_width_bottom, half_width_top, albedo, dropout=0.0, y_centre=0.0) -> Part:
@@ -99,7 +99,7 @@ def prism(profile_xz, half_width_bottom, half_width_top, albedo, dropout=0.0, y_
         d = half_width_bottom + k * zb + sign * y_centre
         nn = np.linalg.norm(n)
         planes.append([*(n / nn), d / nn])
-    return Part(POLY, rc.poly(np.array(planes)), albedo, dropout)
+    return Part(POLY, pr.poly(np.array(planes)), albedo, dropout)
 
 
 def _cut_plane_xy(a, b, inside_point) -> list[float]:
@@ -117,13 +117,13 @@ def rod(p0, p1, radius, albedo, dropout=0.0) -> Part:
     axis = p1 - p0
     length = np.linalg.norm(axis)
     return Part(
-        CYLINDER, rc.cylinder((p0 + p1) / 2, axis / length, radius, length / 2), albedo, dropout
+        CYLINDER, pr.cylinder((p0 + p1) / 2, axis / length, radius, length / 2), albedo, dropout
     )
 
 
 def wheel(centre, radius, width, albedo=0.05, dropout=0.15) -> Part:
     """A wheel: cylinder with its axis across the object (y)."""
-    return Part(CYLINDER, rc.cylinder(centre, (0, 1, 0), radius, width / 2), albedo, dropout)
+    return Part(CYLINDER, pr.cylinder(centre, (0, 1, 0), radius, width / 2), albedo, dropout)
 
 
 def blob(centre, radii, albedo, dropout=0.0, pitch=0.0, yaw=0.0) -> Part:
@@ -132,7 +132,7 @@ def blob(centre, radii, albedo, dropout=0.0, pitch=0.0, yaw=0.0) -> Part:
     cy, sy = np.cos(yaw), np.sin(yaw)
     r_pitch = np.array([[cp, 0, -sp], [0, 1, 0], [sp, 0, cp]])
     r_yaw = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return Part(ELLIPSOID, rc.ellipsoid(centre, radii, r_yaw @ r_pitch), albedo, dropout)
+    return Part(ELLIPSOID, pr.ellipsoid(centre, radii, r_yaw @ r_pitch), albedo, dropout)
 
 
 def _paint(rng) -> float:
@@ -404,7 +404,7 @@ def truck(rng, h, w, l) -> Shape:
         parts.append(
             Part(
                 CYLINDER,
-                rc.cylinder((cargo_c, 0, h - r), (1, 0, 0), r, cargo_l / 2),
+                pr.cylinder((cargo_c, 0, h - r), (1, 0, 0), r, cargo_l / 2),
                 rng.uniform(0.3, 0.8),
                 0.02,
             )
@@ -443,7 +443,7 @@ def tram(rng, h, w, l) -> Shape:
             (win0, win1, GLASS_ALBEDO, TRAM_GLASS_DROPOUT),
             (win1, roof_z, paint, 0.02),
         ):
-            planes = list(rc.box_planes((xc, 0, (z0 + z1) / 2), (seg_l, w, z1 - z0)))
+            planes = list(pr.box_planes((xc, 0, (z0 + z1) / 2), (seg_l, w, z1 - z0)))
             ends = [(n_seg - 1, x1)] + ([(0, x0)] if n_seg > 1 else [])
             for end, xe in ends:
                 if i == end:  # nose: the corners are cut in plan
@@ -452,7 +452,7 @@ def tram(rng, h, w, l) -> Shape:
                         a = np.array([xe, side * (w / 2 - nose_cut)])
                         b = np.array([xe + inward * nose_len, side * w / 2])
                         planes.append(_cut_plane_xy(a, b, np.array([xc, 0.0])))
-            parts.append(Part(POLY, rc.poly(np.array(planes)), alb, drop))
+            parts.append(Part(POLY, pr.poly(np.array(planes)), alb, drop))
         bogie_w = w * 0.8
         for xb in (x0 + 1.5, x1 - 1.5) if seg_l > 5 else (xc,):
             parts.append(box((xb, 0, floor / 2), (2.2, bogie_w, floor), 0.1, 0.1))
@@ -568,7 +568,7 @@ def cyclist(rng, h, w, l) -> Shape:
     ):
         parts.append(rod(p0, p1, tube, frame_alb, 0.1))
     bar = head_tube + [0.0, 0.0, 0.08]
-    parts.append(Part(CYLINDER, rc.cylinder(bar, (0, 1, 0), 0.02, bar_hw), 0.1, 0.1))
+    parts.append(Part(CYLINDER, pr.cylinder(bar, (0, 1, 0), 0.02, bar_hw), 0.1, 0.1))
     # rider
     hip = seat + [0.0, 0.0, 0.08]
     crank = rng.uniform(0, 2 * np.pi)
@@ -685,12 +685,12 @@ def misc(rng, h, w, l) -> Shape:
         parts.append(
             Part(
                 CYLINDER,
-                rc.cylinder((0, 0, (h - 0.2) / 2), (0, 0, 1), r - 0.1, (h - 0.2) / 2),
+                pr.cylinder((0, 0, (h - 0.2) / 2), (0, 0, 1), r - 0.1, (h - 0.2) / 2),
                 alb,
                 0.03,
             )
         )
-        parts.append(Part(CYLINDER, rc.cylinder((0, 0, h - 0.1), (0, 0, 1), r, 0.1), 0.2, 0.03))
+        parts.append(Part(CYLINDER, pr.cylinder((0, 0, h - 0.1), (0, 0, 1), r, 0.1), 0.2, 0.03))
     elif sub == "board":
         bh = h * rng.uniform(0.4, 0.7)
         foot_w = max(w, 0.06)
@@ -718,7 +718,7 @@ def lamp_post(rng) -> Shape:
     arm = rng.uniform(1.0, 2.5)
     parts = [
         Part(
-            CYLINDER, rc.cylinder((0, 0, ph / 2), (0, 0, 1), r, ph / 2), rng.uniform(0.2, 0.5), 0.0
+            CYLINDER, pr.cylinder((0, 0, ph / 2), (0, 0, 1), r, ph / 2), rng.uniform(0.2, 0.5), 0.0
         ),
         box((arm / 2, 0, ph - 0.1), (arm, 0.08, 0.08), 0.3),
         box((arm, 0, ph - 0.25), (0.6, 0.3, 0.2), 0.4),
@@ -728,12 +728,12 @@ def lamp_post(rng) -> Shape:
 
 def sign_post(rng) -> Shape:
     ph = rng.uniform(2.2, 3.2)
-    parts = [Part(CYLINDER, rc.cylinder((0, 0, ph / 2), (0, 0, 1), 0.035, ph / 2), 0.3, 0.0)]
+    parts = [Part(CYLINDER, pr.cylinder((0, 0, ph / 2), (0, 0, 1), 0.035, ph / 2), 0.3, 0.0)]
     if rng.random() < 0.5:
         parts.append(
             Part(
                 CYLINDER,
-                rc.cylinder((0, 0, ph), (1, 0, 0), rng.uniform(0.3, 0.45), 0.015),
+                pr.cylinder((0, 0, ph), (1, 0, 0), rng.uniform(0.3, 0.45), 0.015),
                 0.8,
                 0.0,
             )
@@ -752,7 +752,7 @@ def tree(rng) -> Shape:
     parts = [
         Part(
             CYLINDER,
-            rc.cylinder((0, 0, trunk_h / 2 + 0.3), (0, 0, 1), r, trunk_h / 2 + 0.3),
+            pr.cylinder((0, 0, trunk_h / 2 + 0.3), (0, 0, 1), r, trunk_h / 2 + 0.3),
             0.3,
             0.0,
         ),
@@ -779,7 +779,7 @@ def small_thing(rng) -> Shape:
     sub = str(rng.choice(["bollard", "bin", "bench", "hydrant"]))
     if sub == "bollard":
         bh = rng.uniform(0.6, 1.0)
-        parts = [Part(CYLINDER, rc.cylinder((0, 0, bh / 2), (0, 0, 1), 0.08, bh / 2), 0.4, 0.0)]
+        parts = [Part(CYLINDER, pr.cylinder((0, 0, bh / 2), (0, 0, 1), 0.08, bh / 2), 0.4, 0.0)]
     elif sub == "bin":
         parts = [box((0, 0, 0.55), (0.6, 0.7, 1.1), rng.uniform(0.05, 0.5))]
     elif sub == "bench":
@@ -790,7 +790,7 @@ def small_thing(rng) -> Shape:
             box((-0.8, 0, 0.2), (0.06, 0.45, 0.4), 0.2),
         ]
     else:
-        parts = [Part(CYLINDER, rc.cylinder((0, 0, 0.4), (0, 0, 1), 0.12, 0.4), 0.4, 0.0)]
+        parts = [Part(CYLINDER, pr.cylinder((0, 0, 0.4), (0, 0, 1), 0.12, 0.4), 0.4, 0.0)]
     return make_shape("clutter", sub, parts)
 
 
