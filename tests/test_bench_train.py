@@ -1,4 +1,5 @@
-"""`python -m occjax.bench train`: smoke run, missing-torch exit, and the PyTorch twin network."""
+"""`python -m occjax.bench train`: smoke run, missing-torch exit, what is timed (occjax's own train
+step, one interleaved loop), the cost helpers and the PyTorch twin network."""
 
 from __future__ import annotations
 
@@ -11,7 +12,9 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from occjax.bench import torch_pointnet
+from occjax import models
+from occjax import train as occ_train
+from occjax.bench import flops, torch_pointnet, train_dgcnn, train_steps
 from occjax.bench import train as bench
 from occjax.models import PointNet, feature_transform_regularizer
 
@@ -44,14 +47,17 @@ def test_largest_matmul_and_its_peak():
         return (a @ b).sum() + jnp.einsum("bij,bjk->bik", c, c).sum()
 
     a, b, c = jnp.ones((64, 32)), jnp.ones((32, 48)), jnp.ones((3, 16, 16))
-    cost = bench.step_cost(jax.jit(f), a, b, c)
+    cost = flops.step_cost(jax.jit(f), a, b, c)
     assert cost["flops"] > 0
     spec = cost["matmul"]
     assert (spec["lhs"], spec["rhs"], spec["flops"]) == ((64, 32), (32, 48), 2 * 64 * 48 * 32)
     text = jax.jit(lambda c: jnp.einsum("bij,bjk->bik", c, c)).lower(c).as_text()
-    batched = bench.largest_matmul(text)
+    batched = flops.largest_matmul(text)
     assert (batched["lhs_batch"], batched["flops"]) == ((0,), 2 * 3 * 16 * 16 * 16)
-    assert bench.matmul_peak_gflops(spec, seconds=0.05) > 0
+    assert flops.matmul_peak_gflops(spec, seconds=0.05) > 0
+    assert flops.peak_dtype_str(spec) == "f32 x f32 -> f32"
+    # the names the bench CLI module has always exported
+    assert (bench.step_cost, bench.largest_matmul) == (flops.step_cost, flops.largest_matmul)
 
 
 def _check_cost_fields(out):
@@ -63,8 +69,22 @@ def _check_cost_fields(out):
 
 
 def test_dgcnn_smoke_json_without_torch(monkeypatch, capsys):
-    """``--model dgcnn`` needs no PyTorch (here without the PointNet reference: see below)."""
+    """``--model dgcnn`` needs no PyTorch (here without the PointNet reference: see below) and
+    times the step training runs: ``occjax.train.make_train_step`` of occjax.models' DGCNN."""
     monkeypatch.setattr(bench, "torch_available", lambda: False)
+    built, stepped = [], []
+    make_model, make_train_step = models.make_model, occ_train.make_train_step
+
+    def spy_model(*a, **k):
+        built.append(make_model(*a, **k))
+        return built[-1]
+
+    def spy_step(*a, **k):
+        stepped.append(a[0])
+        return make_train_step(*a, **k)
+
+    monkeypatch.setattr(models, "make_model", spy_model)
+    monkeypatch.setattr(occ_train, "make_train_step", spy_step)
     argv = "--json --model dgcnn --k 4 --width 0.125 --batch 4 --points 16 --steps 1"
     argv += " --repeats 1 --warmup 0 --input-dim 4 --no-pipeline --no-reference"
     assert bench.main(argv.split()) == 0
@@ -74,6 +94,36 @@ def test_dgcnn_smoke_json_without_torch(monkeypatch, capsys):
     assert "cost_vs_pointnet" not in out
     assert all(np.isfinite(v) for v in out["final_loss"].values())
     _check_cost_fields(out)
+    from occjax.models.dgcnn import DGCNN
+
+    assert [type(m) for m in built] == [DGCNN] and built[0].k == 4 and len(stepped) == 1
+    assert out["num_params"] == sum(
+        x.size for x in jax.tree.leaves(nnx.state(built[0], nnx.Param))
+    )
+
+
+def test_time_interleaved_alternates_the_order_and_warms_every_block():
+    calls = []
+
+    class Recorder:
+        def __init__(self, name):
+            self.name = name
+
+        def train(self, steps):
+            calls.append((self.name, "train", steps))
+
+        def infer(self, steps):
+            calls.append((self.name, "infer", steps))
+
+    runners = {"a": Recorder("a"), "b": Recorder("b")}
+    rates, load = train_steps.time_interleaved(
+        runners, repeats=2, warmup=1, steps=3, infer_steps=5
+    )
+    block = [("train", 1), ("train", 3), ("infer", 1), ("infer", 5)]
+    expected = [(n, *m) for order in ("ab", "ba") for n in order for m in block]
+    assert calls == expected
+    assert sorted(rates) == ["a_infer", "a_train", "b_infer", "b_train"]
+    assert all(len(v) == 2 and min(v) > 0 for v in rates.values()) and len(load) == 3
 
 
 def test_dgcnn_against_the_pointnet_reference(monkeypatch):
@@ -94,8 +144,8 @@ def test_dgcnn_against_the_pointnet_reference(monkeypatch):
         def cost(self):
             return {"flops": 1e6, "matmul": None}
 
-    monkeypatch.setattr(bench, "DgcnnRunner", lambda *a: Stub(0.02))
-    monkeypatch.setattr(bench, "JaxRunner", lambda *a: Stub(0.005))
+    seconds = {"dgcnn": 0.02, "pointnet": 0.005}
+    monkeypatch.setattr(train_dgcnn, "JaxRunner", lambda *a, model: Stub(seconds[model]))
     args = bench.parse_args("--model dgcnn --batch 2 --steps 2 --repeats 2 --no-pipeline".split())
     out = bench.run(args)
     assert out["cost_vs_pointnet"] == pytest.approx(
