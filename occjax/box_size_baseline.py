@@ -43,8 +43,8 @@ from occjax import config as config_lib
 from occjax import datasets, evaluate, metrics
 from occjax.data.boxes import BoxNoise, parse_box_noise, perturb_frame, points_in_boxes
 from occjax.data.classes import IGNORED, class_index
-from occjax.data.dataset import frame_objects
 from occjax.data.kitti import load_frame
+from occjax.data.objects import frame_objects
 from occjax.files import atomic_write_bytes, atomic_write_json
 
 STEPS = 3000
@@ -240,7 +240,7 @@ def train_and_test(config, root, frame_ids: Sequence[str] | None = None, *, hidd
     test = folder_objects(root, ids, noise, box_noise_seed)
     rows = prediction_rows(model, test, num_classes, person_sitting, min_points)
     box_record = None if noise is None else {**noise._asdict(), "seed": int(box_noise_seed)}
-    summary = evaluate.summarise(rows, names, data={
+    summary = evaluate.summarise_objects(rows, names, data={
         "source": "kitti", "root": str(root), "split": "training", "labels": None,
         **({"box_noise": box_record} if noise is not None else {})})
     summary.update(frames=len(ids), root=str(root), split="training", labels=None,

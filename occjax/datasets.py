@@ -28,7 +28,7 @@ import numpy as np
 
 from occjax import input_pipeline, preprocess
 from occjax.data.boxes import BoxNoise
-from occjax.data.dataset import find_kitti_root, list_frames
+from occjax.data.objects import find_kitti_root, list_frames
 from occjax.data.splits import read_split_files, split_frames, unused_split_files
 from occjax.parallel import TrainShards, barrier_after, local_shards, num_data_shards
 from occjax.settings import frame_settings, scene_settings

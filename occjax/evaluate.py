@@ -61,7 +61,6 @@ from tqdm.auto import tqdm
 from occjax import cli, metrics, predict, preprocess
 from occjax.data.boxes import BoxNoise, parse_box_noise, perturb_frame
 from occjax.data.classes import IGNORED, class_index
-from occjax.data.dataset import list_frames
 from occjax.data.kitti import (
     KittiFormatError,
     ObjectLabel,
@@ -69,6 +68,7 @@ from occjax.data.kitti import (
     read_labels,
     write_labels,
 )
+from occjax.data.objects import list_frames
 from occjax.datasets import frame_settings
 from occjax.files import check_writable_folder
 from occjax.frame import process_frame
@@ -152,7 +152,7 @@ def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | N
       box_noise: every box perturbed first (``perturb_frame`` with ``box_noise_seed``); not
         with ``cache_dir`` (the cache holds the exact boxes' arrays).
     Returns:
-      (rows, summary): one dict per object in frame then label order, and :func:`summarise`.
+      (rows, summary): one dict per object in frame then label order, and :func:`summarise_objects`.
     """
     config = trained.config
     num_classes, person_sitting = int(config.data.num_classes), str(config.data.person_sitting)
@@ -223,7 +223,7 @@ def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | N
                 queued = 0
     flush()
     box_record = {**box_noise._asdict(), "seed": int(box_noise_seed)} if noisy else None
-    summary = summarise(rows, trained.names, data={
+    summary = summarise_objects(rows, trained.names, data={
         "source": "kitti", "root": str(root), "split": split,
         "labels": None if labels_dir is None else str(labels_dir),
         **({"box_noise": box_record} if noisy else {})})
@@ -236,7 +236,7 @@ def evaluate_folder(trained: predict.Trained, root, frame_ids: Sequence[str] | N
     return rows, summary
 
 
-def summarise(rows: Sequence[dict[str, Any]], names: Sequence[str], data: Any = None
+def summarise_objects(rows: Sequence[dict[str, Any]], names: Sequence[str], data: Any = None
               ) -> dict[str, Any]:
     """The metrics record (``occjax.metrics.metrics_record``: overall, mean_class, per_class,
     per_occlusion, per_distance, confusion, ci95, predictions, ...) of the rows with

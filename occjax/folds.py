@@ -158,7 +158,7 @@ def fold_splits(frame_ids: Sequence[str], groups: dict[str, str], k: int, fold: 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m occjax.folds ROOT``: the scan-continuity groups of ROOT's labelled frames."""
-    from occjax.data.dataset import list_frames
+    from occjax.data.objects import list_frames
 
     args = list(sys.argv[1:] if argv is None else argv)
     if len(args) != 1:

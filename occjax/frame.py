@@ -58,8 +58,8 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from occjax.data.dataset import frame_objects, pad_boxes, pad_scan
 from occjax.data.kitti import Frame
+from occjax.data.objects import frame_objects, pad_boxes, pad_scan
 from occjax.ground import GroundConfig
 from occjax.ground import fit as fit_ground_model
 

@@ -32,8 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from occjax import cli
-from occjax.data.dataset import frame_objects, list_frames
 from occjax.data.kitti import load_frame
+from occjax.data.objects import frame_objects, list_frames
 from occjax.frame import FrameSettings, frame_key, occlude_frame
 from occjax.ground import ground_height
 from occjax.occlusion import OccludedObject

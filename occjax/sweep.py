@@ -60,7 +60,7 @@ from occjax.sweep_runs import (  # noqa: F401 (re-exported)
     results_problem,
 )
 from occjax.sweep_runs import run_fingerprint as _run_fingerprint
-from occjax.sweep_summary import fmt_accuracy, summarise
+from occjax.sweep_summary import fmt_accuracy, summarise_sweep
 
 DEFAULT_CONFIGS = ("kitti7_raw", "kitti7_occ", "kitti5_raw", "kitti5_occ")
 DEFAULT_SEEDS = (0, 1, 2)
@@ -390,7 +390,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"[sweep] runs took {time.perf_counter() - t0:.0f} s", flush=True)
         if eval_root is not None:
             eval_failed = evaluate_runs(runs, eval_root)
-    summarise(root, runs, eval_root)
+    summarise_sweep(root, runs, eval_root)
     print(f"[sweep] summary: {root}/summary.md", flush=True)
     if failed or eval_failed:
         if failed:

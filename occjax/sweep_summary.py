@@ -145,7 +145,7 @@ def _ordered(cfgs: dict, n_cls: int) -> list[str]:
                                          cfgs[k]["input"]))
 
 
-def summarise(root: Path, runs: Sequence[Run], eval_root=None) -> dict:
+def summarise_sweep(root: Path, runs: Sequence[Run], eval_root=None) -> dict:
     """Writes summary.json, summary.md and the figures under ``root``; returns the summary.
 
     With ``eval_root``, the runs' cached evaluations on it (``sweep_runs.load_eval``) make the

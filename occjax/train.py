@@ -446,7 +446,7 @@ def train_epoch(
     }
 
 
-def predict(
+def probabilities(
     eval_fn: Callable,
     state: TrainState,
     objects: input_pipeline.Objects,
@@ -464,12 +464,12 @@ def predict(
     return np.concatenate(out)
 
 
-def evaluate(
+def score_objects(
     eval_fn, state, objects, mesh, batch_size, num_classes, names, *, data=None, ci=False
 ) -> tuple[dict, np.ndarray]:
     """The metrics record (``occjax.metrics.metrics_record``; bootstrap intervals with ``ci``)
     of ``objects`` and their (N, C) probabilities."""
-    probs = predict(eval_fn, state, objects, mesh, batch_size)
+    probs = probabilities(eval_fn, state, objects, mesh, batch_size)
     preds = probs.argmax(-1) if len(objects) else np.zeros(0, np.int64)
     record = metrics.metrics_record(
         objects.labels, preds, names, objects.frame_ids, objects.index,
@@ -671,7 +671,8 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
                 host_sync_every=int(train_cfg.host_sync_every_steps),
                 sizes=sizes,
             )
-            val, _ = evaluate(eval_fn, state, datasets["val"], mesh, eval_bs, num_classes, names)
+            val, _ = score_objects(
+                eval_fn, state, datasets["val"], mesh, eval_bs, num_classes, names)
             step = int(jax.device_get(state.step))
             line.update(
                 epoch=epoch,
@@ -714,9 +715,10 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
     if best_restored is None:
         raise RuntimeError(f"no checkpoint in {workdir}/checkpoints")
     best_state = put_replicated(mesh, best_restored[0])
-    test, _ = evaluate(eval_fn, best_state, datasets["test"], mesh, eval_bs, num_classes, names,
-                       data={"source": data_record["source"], "root": data_record["root"],
-                             "split": "test"}, ci=True)
+    test, _ = score_objects(
+        eval_fn, best_state, datasets["test"], mesh, eval_bs, num_classes, names,
+        data={"source": data_record["source"], "root": data_record["root"], "split": "test"},
+        ci=True)
     majority = metrics.majority_share(test)
     results = metrics.nan_to_none(
         {

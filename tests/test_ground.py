@@ -13,8 +13,8 @@ from xla_options import XLA_DEFAULTS
 
 from occjax import gp, ground
 from occjax.data.boxes import box_bottom_z, labels_to_boxes
-from occjax.data.dataset import list_frames
 from occjax.data.kitti import load_frame, read_velodyne
+from occjax.data.objects import list_frames
 
 SMALL = ground.GroundConfig(num_sectors=16, num_bins=12, bin_size=2.0, fuse_sectors=1)
 GROUND_CLASSES = (40, 44, 48, 49, 60, 72)

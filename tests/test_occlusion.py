@@ -24,8 +24,8 @@ from xla_options import XLA_DEFAULTS
 
 from occjax import reference
 from occjax.data.boxes import labels_to_boxes, points_in_boxes
-from occjax.data.dataset import pad_boxes, pad_scan
 from occjax.data.kitti import load_frame
+from occjax.data.objects import pad_boxes, pad_scan
 from occjax.frame import (
     FrameSettings,
     box_groups,

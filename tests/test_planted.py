@@ -72,7 +72,7 @@ def test_distance_bands_are_half_open_on_the_far_side():
              "predicted": "Car" if ok else "Pedestrian", "kitti_occluded": 0, "distance": d,
              "in_metrics": True, "n_overflow": 0}
             for i, (d, ok) in enumerate(zip(distances, right, strict=True))]
-    summary = evaluate.summarise(rows, ["Car", "Pedestrian"])
+    summary = evaluate.summarise_objects(rows, ["Car", "Pedestrian"])
     bands = {"0-20": (0.0, 20.0), "20-40": (20.0, 40.0), "40+": (40.0, math.inf)}
     assert list(summary["per_distance"]) == list(bands)
     for band, (lo, hi) in bands.items():
@@ -107,7 +107,7 @@ def test_best_epoch_is_the_earliest_of_equal_validation_scores(tmp_path, monkeyp
     datasets = {"train": shapes_dataset(32, 16, 0), "val": shapes_dataset(16, 16, 1),
                 "test": shapes_dataset(16, 16, 2)}
     scores = iter([0.5, 0.7, 0.7])
-    real = train.evaluate
+    real = train.score_objects
     tested = []
 
     def fake_evaluate(eval_fn, state, objects, *args, **kwargs):
@@ -119,7 +119,7 @@ def test_best_epoch_is_the_earliest_of_equal_validation_scores(tmp_path, monkeyp
             tested.append(int(np.asarray(state.step).reshape(-1)[0]))
         return report, probs
 
-    monkeypatch.setattr(train, "evaluate", fake_evaluate)
+    monkeypatch.setattr(train, "score_objects", fake_evaluate)
     config = tiny_config(epochs=3)
     config.train.batch_size = 16
     results = train.train_and_evaluate(config, tmp_path, datasets=datasets, progress=False)

@@ -53,7 +53,7 @@ def test_summary_tables_and_paired_differences(tmp_path):
     _write(runs[1], _results(0.64, 0.84, 0.7, {0: 0.9, 2: 0.7}, 4))
     _write(runs[2], _results(0.70, 0.90, 0.6, {0: 0.95, 2: 0.8}, 5))
     _write(runs[3], _results(0.78, 0.92, 0.8, {0: 0.95, 2: 0.9}, 6))
-    summary = sweep.summarise(tmp_path, runs)
+    summary = sweep.summarise_sweep(tmp_path, runs)
 
     raw = summary["configs"]["kitti7_raw"]
     assert raw["mean_class"]["mean"] == pytest.approx(0.62)
@@ -194,8 +194,8 @@ def test_ablation_and_sim_to_real_tables(tmp_path, monkeypatch):
         assert cache_dir == tmp_path / "preprocessed"
         run = next(r for r in runs if str(r.workdir) == trained.names[0])
         calls.append(run.label)
-        s = evaluate.summarise(_eval_rows(correct[(run.model, inputs[run.config])][run.seed]),
-                               CLASSES_7)
+        rows = _eval_rows(correct[(run.model, inputs[run.config])][run.seed])
+        s = evaluate.summarise_objects(rows, CLASSES_7)
         s.update(frames=1, min_points=1)
         return [], s
 
@@ -208,7 +208,7 @@ def test_ablation_and_sim_to_real_tables(tmp_path, monkeypatch):
     _write(runs[0], _axis_results("pointnet", "raw", 0.60, 0.80, {0: 0.9, 2: 0.5}) | {"x": 1})
     assert sweep.evaluate_runs(runs, kitti) == [] and calls[10:] == ["pointnet/kitti7_raw"]
 
-    summary = sweep.summarise(root, runs, kitti)
+    summary = sweep.summarise_sweep(root, runs, kitti)
     cfgs = summary["configs"]
     assert summary["ablation"]["7"] == ["pointnet/kitti7_raw", "pointnet/kitti7_box_fill",
                                         "pointnet/kitti7_occ", "dgcnn/kitti7_raw",
@@ -256,7 +256,7 @@ def test_ablation_and_sim_to_real_tables(tmp_path, monkeypatch):
 
     # --summary-only reads only the cache; a stale evaluation is reported as missing
     _write(runs[1], _axis_results("pointnet", "raw", 0.64, 0.84, {0: 0.9, 2: 0.7}) | {"x": 2})
-    summary = sweep.summarise(root, runs, kitti)
+    summary = sweep.summarise_sweep(root, runs, kitti)
     assert summary["kitti_eval"]["missing"] == ["pointnet/kitti7_raw seed 1"]
     assert summary["kitti_eval"]["configs"]["pointnet/kitti7_raw"]["seeds"] == [0]
 

@@ -207,7 +207,7 @@ SHARDED = textwrap.dedent(
                     assert len(batch["points"].sharding.device_set) == 4
                 state, m = step(state, batch, rng)
                 losses.append(float(m["loss"]))
-        probs = train.predict(ev, state, objs, mesh, 16)
+        probs = train.probabilities(ev, state, objs, mesh, 16)
         out[name] = {{"losses": losses, "probs": probs.tolist()}}
     print("RESULT" + json.dumps(out))
     """

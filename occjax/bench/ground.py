@@ -33,8 +33,8 @@ import numpy as np
 
 from occjax import ground
 from occjax.data.boxes import box_bottom_z, labels_to_boxes
-from occjax.data.dataset import find_kitti_root, list_frames
 from occjax.data.kitti import load_frame, read_velodyne
+from occjax.data.objects import find_kitti_root, list_frames
 
 # SemanticKITTI classes that are ground.
 GROUND_CLASSES = (40, 44, 48, 49, 60, 72)

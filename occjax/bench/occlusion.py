@@ -40,8 +40,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from occjax.data.dataset import frame_objects, list_frames
 from occjax.data.kitti import load_frame
+from occjax.data.objects import frame_objects, list_frames
 from occjax.frame import FrameSettings, StageTimer, frame_key, occlude_frame, process_frame
 from occjax.reference import reference_counts
 
@@ -98,7 +98,7 @@ def _baseline_frame(points, boxes):
 
 def _first_pass_ground(frame_id: str, points, settings: FrameSettings) -> float:
     """Seconds of the ground fit of one frame without its second pass."""
-    from occjax.data.dataset import pad_scan
+    from occjax.data.objects import pad_scan
     from occjax.frame import SCAN_BUCKET, _ground
 
     first = dataclasses.replace(settings.ground, second_pass=False)

@@ -107,7 +107,7 @@ def measure(root: Path, frames: int | None, config_name: str) -> dict:
         raise SystemExit("the persistent XLA cache is on (jax_compilation_cache_dir="
                          f"{jax.config.jax_compilation_cache_dir}); measure in a fresh process")
     from occjax import preprocess
-    from occjax.data.dataset import list_frames
+    from occjax.data.objects import list_frames
     from occjax.datasets import frame_settings
 
     compiles: list[tuple[str, str, float]] = []

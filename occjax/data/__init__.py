@@ -10,16 +10,6 @@ from occjax.data.boxes import (
     project_velo_to_image,
 )
 from occjax.data.classes import CLASSES_5, CLASSES_7, IGNORED, class_index, class_names
-from occjax.data.dataset import (
-    KittiIndex,
-    ObjectRecord,
-    ObjectSample,
-    build_index,
-    find_kitti_root,
-    frame_objects,
-    list_frames,
-    object_samples,
-)
 from occjax.data.kitti import (
     Calib,
     Frame,
@@ -32,5 +22,15 @@ from occjax.data.kitti import (
     write_calib,
     write_labels,
     write_velodyne,
+)
+from occjax.data.objects import (
+    KittiIndex,
+    ObjectRecord,
+    ObjectSample,
+    build_index,
+    find_kitti_root,
+    frame_objects,
+    list_frames,
+    object_samples,
 )
 from occjax.data.splits import read_split_file, split_frames, write_split_file

@@ -384,8 +384,8 @@ def dataset_statistics(root: str | os.PathLike, frame_ids: Sequence[str] | None 
     "occlusion_share" [4], "points_median", "points_p10", "points_p90", "zero_points_share",
     "distance_median"}}}.
     """
-    from occjax.data.dataset import list_frames, object_samples
     from occjax.data.kitti import load_frame
+    from occjax.data.objects import list_frames, object_samples
 
     ids = list(frame_ids) if frame_ids is not None else list(list_frames(root))
     per: dict[str, list] = {}
