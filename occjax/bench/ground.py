@@ -32,13 +32,13 @@ import jax
 import numpy as np
 
 from occjax import ground
+from occjax.bench.roots import default_kitti_root
 from occjax.data.boxes import box_bottom_z, labels_to_boxes
 from occjax.data.kitti import load_frame, read_velodyne
-from occjax.data.objects import find_kitti_root, list_frames
+from occjax.data.objects import list_frames
 
 # SemanticKITTI classes that are ground.
 GROUND_CLASSES = (40, 44, 48, 49, 60, 72)
-DEFAULT_ROOT = Path(__file__).resolve().parents[2].parent / "shared" / "kitti"
 
 
 def box_error_rows(root, frame_ids, fit_fn, max_range: float = 50.0) -> list[dict]:
@@ -196,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=None, help="also write the results here")
     args = ap.parse_args(argv)
 
-    root = find_kitti_root(args.root) or (DEFAULT_ROOT if DEFAULT_ROOT.is_dir() else None)
+    root = default_kitti_root(args.root)
     if root is None:
         print("no KITTI root found (use --root or $KITTI_ROOT)")
         return 2

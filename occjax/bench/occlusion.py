@@ -4,8 +4,9 @@ baseline and the literal NumPy reference.
 ``python -m occjax.bench occlusion [--kitti ROOT] [--json] [--frames N] [--reference-frames R]
 [--repeats K] [--no-baseline]``
 
-For each of the first N frames of ROOT (default ``../shared/kitti`` beside the repository where
-present, else a synthetic dataset from ``occjax.synthetic.generate_dataset``):
+For each of the first N frames of ROOT (default: ``$KITTI_ROOT``, ``data/kitti`` or
+``../shared/kitti`` beside the repository, as every bench (``occjax.bench.roots``); else a
+synthetic dataset from ``occjax.synthetic.generate_dataset``):
 
 * ``occjax.frame.occlude_frame`` -- the function training's preprocessing calls, with its
   capacity ladders -- is timed per frame (median of ``--repeats``; ground + occlusion, padding
@@ -40,12 +41,12 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from occjax.bench.roots import default_kitti_root
 from occjax.data.kitti import load_frame
 from occjax.data.objects import frame_objects, list_frames
 from occjax.frame import FrameSettings, StageTimer, frame_key, occlude_frame, process_frame
 from occjax.reference import reference_counts
 
-REPO = Path(__file__).resolve().parents[2]
 TIMED = f"{occlude_frame.__module__}.{occlude_frame.__qualname__}"
 
 
@@ -66,9 +67,10 @@ jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 
 def default_root() -> Path:
-    shared = REPO.parent / "shared" / "kitti"
-    if (shared / "training" / "velodyne").is_dir():
-        return shared
+    """``bench.roots.default_kitti_root()``, else a synthetic dataset of 8 frames."""
+    real = default_kitti_root()
+    if real is not None:
+        return real
     try:
         from occjax.synthetic import generate_dataset
     except ImportError as err:  # pragma: no cover - depends on the checkout

@@ -50,6 +50,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from occjax.bench.roots import default_kitti_root
 from occjax.data.classes import CLASSES_7, FRUSTUM_SIZE_MEANS, KITTI_SIZE_MEANS
 from occjax.files import atomic_write_json
 
@@ -580,17 +581,6 @@ def plot_report(
         ax.tick_params(axis="x", labelsize=7)
     paths.append(_save(fig, out_dir / "realism_shape.png"))
     return paths
-
-
-def default_kitti_root() -> Path | None:
-    """--kitti default: $KITTI_ROOT, data/kitti, else ../shared/kitti beside the checkout."""
-    from occjax.data import find_kitti_root
-
-    root = find_kitti_root()
-    if root is not None:
-        return root
-    shared = Path(__file__).resolve().parents[2].parent / "shared" / "kitti"
-    return shared if (shared / "training" / "velodyne").is_dir() else None
 
 
 def default_real_roots() -> list[Path]:
