@@ -13,7 +13,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 from train_helpers import shapes_dataset, tiny_config  # noqa: E402
 
-from occjax import input_pipeline, train  # noqa: E402
+from occjax import finetune, input_pipeline, train  # noqa: E402
 from occjax.checkpoints import Checkpoints, named_leaves  # noqa: E402
 
 
@@ -78,18 +78,18 @@ def test_a_checkpoint_that_does_not_fit_is_refused_by_name(source_run, tmp_path)
     config.model.width = 0.125
     _, params, stats = train.build_model(config, jax.random.key(0))
     like = train.init_state(params, stats, train.make_optimizer(config.train)[0])
-    with pytest.raises(train.InitFromMismatch, match="model.width=0.0625, this one "
+    with pytest.raises(finetune.InitFromMismatch, match="model.width=0.0625, this one "
                                                      "model.width=0.125"):
-        train.init_from_checkpoint(config, like)
+        finetune.init_from_checkpoint(config, like)
     config.train.init_from = str(source_run.parent / "{config}{seed}")  # a template
     config.seed = 3
-    assert train.init_from_workdir(config) == source_run.parent / "tiny3"
+    assert finetune.init_from_workdir(config) == source_run.parent / "tiny3"
     config.train.init_from = str(tmp_path / "nowhere")
-    with pytest.raises(train.InitFromMismatch, match="not a training workdir"):
-        train.init_from_checkpoint(config, like)
+    with pytest.raises(finetune.InitFromMismatch, match="not a training workdir"):
+        finetune.init_from_checkpoint(config, like)
     with pytest.raises(ValueError, match="'mlp9' names no parameter"):
-        train.trainable_mask(params, "mlp1, mlp9")
-    mask = named_leaves(train.trainable_mask(params, "mlp1"))
+        finetune.trainable_mask(params, "mlp1, mlp9")
+    mask = named_leaves(finetune.trainable_mask(params, "mlp1"))
     assert {k for k, v in mask.items() if v == 0} == {k for k in mask if k.startswith("mlp1.")}
 
 
