@@ -39,15 +39,11 @@ from occjax.data.kitti import (
 )
 from occjax.data.splits import write_split_file
 from occjax.files import atomic_write_bytes, atomic_write_json
-from occjax.synthetic import raycast as rc
+from occjax.synthetic import primitives as pr
 from occjax.synthetic import terrain as tr
-from occjax.synthetic.scene import (
-    GENERATOR_VERSION,
-    FrameData,
-    SceneConfig,
-    frame_rng,
-    render_frame,
-)
+from occjax.synthetic.render import FrameData
+from occjax.synthetic.scene import frame_rng, render_frame
+from occjax.synthetic.settings import GENERATOR_VERSION, SceneConfig
 
 MANIFEST_NAME = "synthetic_manifest.json"
 DEFAULT_CONFIG = SceneConfig()
@@ -282,7 +278,7 @@ class GroundTruth:
         pts = np.asarray(points, float)[:, :3]
         out = np.zeros(len(pts), bool)
         for p in self.object_primitives(object_id):
-            out |= rc.inside(int(self["prim_kind"][p]), self["prim_params"][p], pts, margin)
+            out |= pr.inside(int(self["prim_kind"][p]), self["prim_params"][p], pts, margin)
         return out
 
     def hidden_points(self, object_id: int) -> np.ndarray:
@@ -388,8 +384,8 @@ def dataset_statistics(root: str | os.PathLike, frame_ids: Sequence[str] | None 
     "occlusion_share" [4], "points_median", "points_p10", "points_p90", "zero_points_share",
     "distance_median"}}}.
     """
-    from occjax.data.dataset import list_frames, object_samples
     from occjax.data.kitti import load_frame
+    from occjax.data.objects import list_frames, object_samples
 
     ids = list(frame_ids) if frame_ids is not None else list(list_frames(root))
     per: dict[str, list] = {}
