@@ -29,7 +29,6 @@ writes ``rows.jsonl`` and ``summary.json`` there.
 from __future__ import annotations
 
 import json
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -39,8 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from occjax import cli, datasets, evaluate, metrics
 from occjax import config as config_lib
-from occjax import datasets, evaluate, metrics
 from occjax.data.boxes import BoxNoise, parse_box_noise, perturb_frame, points_in_boxes
 from occjax.data.classes import IGNORED, class_index
 from occjax.data.kitti import load_frame
@@ -261,6 +260,7 @@ def write_results(out_dir, rows: Sequence[dict[str, Any]], summary: dict[str, An
     atomic_write_json(out / "summary.json", summary)
 
 
+@cli.entry_point
 def main(argv: Sequence[str] | None = None) -> int:
     parser = config_lib.argument_parser("python -m occjax.box_size_baseline",
                                         __doc__.split("\n")[0])
@@ -288,14 +288,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         frames = None if args.frames is None else [f"{int(f):06d}" for f in args.frames]
     except ValueError as err:
         parser.error(str(err))
-    try:
-        rows, summary = train_and_test(config, args.eval_kitti, frames, hidden=args.hidden,
-                                       box_noise=box_noise, box_noise_seed=args.box_noise_seed)
-        if args.out is not None:
-            write_results(args.out, rows, summary)
-    except (OSError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    rows, summary = train_and_test(config, args.eval_kitti, frames, hidden=args.hidden,
+                                   box_noise=box_noise, box_noise_seed=args.box_noise_seed)
+    if args.out is not None:
+        write_results(args.out, rows, summary)
     if args.json:
         for r in rows:
             print(json.dumps(metrics.nan_to_none(r)))
@@ -306,4 +302,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run(main)

@@ -21,7 +21,6 @@ groups of the other folds, about ``val_fraction`` of their frames).
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -158,18 +157,16 @@ def fold_splits(frame_ids: Sequence[str], groups: dict[str, str], k: int, fold: 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m occjax.folds ROOT``: the scan-continuity groups of ROOT's labelled frames."""
+    import argparse
+
     from occjax.data.objects import list_frames
 
-    args = list(sys.argv[1:] if argv is None else argv)
-    if len(args) != 1:
-        print("usage: python -m occjax.folds KITTI_ROOT", file=sys.stderr)
-        return 2
-    try:
-        ids = list_frames(args[0])
-        grids = {f: occupancy(_read(args[0], f)) for f in ids}
-    except (OSError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    parser = argparse.ArgumentParser(prog="python -m occjax.folds",
+                                     description=main.__doc__.split("\n")[0])
+    parser.add_argument("root", metavar="KITTI_ROOT", help="KITTI object root (training/)")
+    root = parser.parse_args(argv).root
+    ids = list_frames(root)
+    grids = {f: occupancy(_read(root, f)) for f in ids}
     groups = link_groups(grids)
     by_group: dict[str, list[str]] = {}
     for f, g in groups.items():
@@ -190,4 +187,6 @@ def _read(root, fid):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from occjax import cli
+
+    cli.run(cli.entry_point(main))

@@ -591,7 +591,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``python -m occjax.sweep_summary --eval-kitti ROOT NAME=SWEEP_FOLDER ...``: the regime
     tables (:func:`regime_tables`) of several sweeps' cached evaluations on ROOT."""
     import argparse
-    import sys
 
     parser = argparse.ArgumentParser(prog="python -m occjax.sweep_summary",
                                      description=main.__doc__.split("\n")[0])
@@ -604,13 +603,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not sep or not Path(folder).is_dir():
             parser.error(f"{item!r}: expected NAME=SWEEP_FOLDER (an existing folder)")
         regimes[name] = Path(folder)
-    try:
-        print(regime_tables(regimes, Path(args.eval_kitti)))
-    except (OSError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    print(regime_tables(regimes, Path(args.eval_kitti)))
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from occjax import cli
+
+    cli.run(cli.entry_point(main))
