@@ -17,6 +17,7 @@ from __future__ import annotations
 import errno
 import functools
 import os
+import signal
 import sys
 from collections.abc import Callable, Sequence
 
@@ -76,12 +77,37 @@ def entry_point(main: Callable[[Sequence[str] | None], int | None]) -> Callable:
     return wrapped
 
 
+# A parent that starts occjax tools as children (the sweep) names itself here: see end_with_parent.
+END_WITH_PARENT = "OCCJAX_END_WITH_PID"
+
+
+def end_with_parent() -> None:
+    """When ``$OCCJAX_END_WITH_PID`` names this process's parent, Linux sends this process
+    SIGINT (handled as Ctrl-C: the epoch's checkpoint is kept, exit 130) once that parent ends,
+    even by SIGKILL, so a sweep's training runs never outlive it. The variable is removed so
+    that this process's own children do not inherit it. Where ``prctl`` is not available (not
+    Linux) nothing is armed."""
+    pid = os.environ.pop(END_WITH_PARENT, None)
+    if not pid or not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        armed = libc.prctl(1, int(signal.SIGINT), 0, 0, 0) == 0  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if armed and os.getppid() != int(pid):  # the parent ended before prctl took hold
+        os.kill(os.getpid(), signal.SIGINT)
+
+
 def run(main: Callable[[Sequence[str] | None], int]) -> None:
     """``sys.exit(main())``, with a Ctrl-C that lands outside ``main`` (at start-up or exit)
     reported the same way. An interrupted process ends at once (``os._exit`` after flushing):
     the interpreter's teardown while XLA threads are still compiling or running can crash
     (SIGSEGV, exit 139) instead of exiting 130; everything of the run is already on disk."""
     try:
+        end_with_parent()
         code = main()
     except KeyboardInterrupt:
         code = interrupted()

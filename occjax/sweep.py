@@ -192,6 +192,7 @@ def _run_pending(pending, active, failed, groups, free, preset, overrides) -> No
             cores = groups[slot]
             env = dict(os.environ)
             env.setdefault("PYTHONUNBUFFERED", "1")
+            env[cli_lib.END_WITH_PARENT] = str(os.getpid())  # the run stops if the sweep is killed
             proc = subprocess.Popen(
                 _command(run, preset, overrides), stdout=log, stderr=subprocess.STDOUT, env=env
             )

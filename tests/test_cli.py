@@ -1,0 +1,65 @@
+"""occjax.cli: a child started with $OCCJAX_END_WITH_PID ends when its parent is killed."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+# the parent starts one child that arms end_with_parent and then sleeps; it prints the child's
+# pid and waits to be killed
+PARENT = textwrap.dedent("""
+    import os, subprocess, sys, time
+    env = dict(os.environ, OCCJAX_END_WITH_PID=str(os.getpid()))
+    child = subprocess.Popen([sys.executable, "-c", (
+        "import time\\n"
+        "from occjax import cli\\n"
+        "cli.end_with_parent()\\n"
+        "import os\\n"
+        "assert 'OCCJAX_END_WITH_PID' not in os.environ\\n"
+        "print('armed', flush=True)\\n"
+        "time.sleep(60)\\n")], env=env, stdout=subprocess.PIPE, text=True)
+    assert child.stdout.readline().strip() == "armed"
+    print(child.pid, flush=True)
+    time.sleep(60)
+""")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"  # a zombie has ended
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl(PR_SET_PDEATHSIG)")
+def test_a_child_ends_when_its_parent_is_killed():
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    parent = subprocess.Popen([sys.executable, "-c", PARENT], stdout=subprocess.PIPE, text=True,
+                              env=env)
+    try:
+        child = int(parent.stdout.readline())
+        assert _alive(child)
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.monotonic() + 20
+        while _alive(child) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _alive(child), "the child outlived its killed parent"
+    finally:
+        parent.kill()
+
+
+def test_without_the_variable_nothing_is_armed(monkeypatch):
+    from occjax import cli
+
+    monkeypatch.delenv(cli.END_WITH_PARENT, raising=False)
+    cli.end_with_parent()  # would interrupt this process if it armed anything wrongly
+    assert cli.END_WITH_PARENT not in os.environ
