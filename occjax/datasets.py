@@ -212,6 +212,9 @@ def prepare_datasets(
     log(f"data: {info.source} at {info.root} ({info.how})")
     splits = make_splits(info.root, config.data, cross_validate=info.source == "kitti")
     data_id = {"source": info.source, "root": str(info.root), "frame_list": settings_key(splits)}
+    mix = mix_roots(config.data)
+    if mix:  # the mixed-in roots as they resolve from here (a relative path moves with the cwd)
+        data_id["mix_roots"] = [str(r.resolve()) for r in mix]
     settings = frame_settings(config)
     mode = input_pipeline.input_mode(config.input)
     cache_dir = Path(config.data.cache_dir) / "preprocessed"
@@ -268,7 +271,6 @@ def prepare_datasets(
         if name not in datasets:
             loaded[name] = [load(name, (0, 1))]
             datasets[name] = inputs(loaded[name][0])
-    mix = mix_roots(config.data)
     sources = None
     if mix:
         if sharded_train:
@@ -289,6 +291,7 @@ def prepare_datasets(
         "how": info.how,
         "frames": {k: len(v) for k, v in splits.items()},
         "frame_list": data_id["frame_list"],
+        **({"mix_roots": data_id["mix_roots"]} if mix else {}),
         "preprocess_cache": cache,
         "occlusion_overflow": overflow_record,
         "data_shards": shards,

@@ -135,8 +135,12 @@ def check_workdir_config(workdir: Path, config_json: dict) -> None:
 
 def data_pin(record: dict) -> dict:
     """What identifies the data of a run: its source, resolved root and a fingerprint of its
-    frame list (every split's frame ids)."""
-    return {k: record.get(k) for k in ("source", "root", "frame_list")}
+    frame list (every split's frame ids), and the resolved ``data.mix_roots`` where it mixes
+    some in."""
+    pin = {k: record.get(k) for k in ("source", "root", "frame_list")}
+    if record.get("mix_roots"):
+        pin["mix_roots"] = list(record["mix_roots"])
+    return pin
 
 
 def check_data_pin(workdir: Path, pin: dict) -> None:
@@ -150,8 +154,13 @@ def check_data_pin(workdir: Path, pin: dict) -> None:
     was, now = old[DATA_PIN], pin
     if {k: was.get(k) for k in now} == now:
         return
-    what = ("its frames differ" if (was.get("source"), was.get("root")) == (now.get("source"),
-            now.get("root")) else f"it resolves to {now.get('source')} data at {now.get('root')}")
+    if (was.get("source"), was.get("root")) != (now.get("source"), now.get("root")):
+        what = f"it resolves to {now.get('source')} data at {now.get('root')}"
+    elif "mix_roots" in now and was.get("mix_roots") != now["mix_roots"]:
+        what = (f"its data.mix_roots resolve to {now['mix_roots']}, the run's to "
+                f"{was.get('mix_roots')}")
+    else:
+        what = "its frames differ"
     raise ValueError(
         f"{workdir / 'config.json'} pins the run's data to {was.get('source')} data at "
         f"{was.get('root')} (frame list {was.get('frame_list')}), but this command's data "

@@ -154,6 +154,22 @@ def test_prepare_datasets_pins_the_resolved_root_and_frame_list(kitti_root, tmp_
     with pytest.raises(Stop):
         datasets.prepare_datasets(config, progress=False, check_data=check)
     assert seen[2]["frame_list"] != seen[0]["frame_list"]
+    # mixed-in roots are pinned as they resolve from the working directory
+    monkeypatch.chdir(kitti_root.parent)
+    config.data.mix_roots = kitti_root.name
+    with pytest.raises(Stop):
+        datasets.prepare_datasets(config, progress=False, check_data=check)
+    assert seen[3]["mix_roots"] == [str(kitti_root.resolve())]
+    assert "mix_roots" not in seen[2]
+
+
+def test_a_rerun_whose_mixed_in_roots_resolve_elsewhere_is_refused(tmp_path):
+    pin = {"source": "synthetic", "root": "/cache/syn", "frame_list": "0123456789abcdef",
+           "mix_roots": ["/data/a/kitti_seq"]}
+    _pinned(tmp_path, workdir_lib.data_pin(pin))
+    workdir_lib.check_data_pin(tmp_path, workdir_lib.data_pin(pin))
+    with pytest.raises(ValueError, match="mix_roots resolve to .*/data/b/kitti_seq"):
+        workdir_lib.check_data_pin(tmp_path, {**pin, "mix_roots": ["/data/b/kitti_seq"]})
 
 
 def test_per_process_fields_are_never_compared(tmp_path):
