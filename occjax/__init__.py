@@ -6,6 +6,13 @@ The pure-function API (ground, occlusion, sampling) and the per-frame functions 
 
 __version__ = "0.1.0"
 
+import sys as _sys
+
+if _sys.argv[:1] == ["-m"]:  # being imported by `python -m occjax.<tool>` (see _startup)
+    from occjax import _startup
+
+    _startup.interrupt_while_importing()
+
 from occjax.frame import (
     SAMPLE_MODES,
     FrameOcclusion,

@@ -21,12 +21,11 @@ import signal
 import sys
 from collections.abc import Callable, Sequence
 
+from occjax._startup import EXIT_INTERRUPTED, INTERRUPTED, disarm
 from occjax.config import ConfigError
 
 EXIT_ERROR = 1
 EXIT_CONFIG = 2
-EXIT_INTERRUPTED = 130
-INTERRUPTED = "interrupted; run the same command to resume"
 
 class UsageError(ValueError):
     """Command-line arguments that do not go together; exit status 2."""
@@ -66,6 +65,7 @@ def entry_point(main: Callable[[Sequence[str] | None], int | None]) -> Callable:
 
     @functools.wraps(main)
     def wrapped(argv: Sequence[str] | None = None) -> int:
+        disarm()  # from here a Ctrl-C is a KeyboardInterrupt the tool handles
         try:
             return int(main(argv) or 0)
         except KeyboardInterrupt:

@@ -63,3 +63,26 @@ def test_without_the_variable_nothing_is_armed(monkeypatch):
     monkeypatch.delenv(cli.END_WITH_PARENT, raising=False)
     cli.end_with_parent()  # would interrupt this process if it armed anything wrongly
     assert cli.END_WITH_PARENT not in os.environ
+
+
+def test_a_ctrl_c_while_a_tool_imports_is_the_one_interrupt_line():
+    """As `python -m occjax.<tool>` locates its module (sys.argv[0] == '-m'), importing occjax
+    arms the handler; a SIGINT before the tool's main starts ends with exit 130 and the line."""
+    code = ("import sys; sys.argv = ['-m']\n"
+            "import occjax, os, signal, time\n"
+            "os.kill(os.getpid(), signal.SIGINT)\n"
+            "time.sleep(30)\n")
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                          timeout=120)
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.strip() == "interrupted; run the same command to resume"
+
+
+def test_a_plain_import_of_occjax_leaves_ctrl_c_alone():
+    code = ("import signal, occjax\n"
+            "assert signal.getsignal(signal.SIGINT) is signal.default_int_handler\n")
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
