@@ -42,7 +42,9 @@ Polar GP model (``fit_ground`` -> ``PolarGround``), in the spirit of Chen et al.
    (filter and smoother, no gate) on the prototypes accepted by that gate.
 4. ``heights`` is the posterior mean at the bin centres, fused across neighbouring sectors by
    precision weighting (``fuse_sectors``, ``fuse_length``), so cells deep in an occluded gap take
-   their height from the ground seen beside them; heights are finite everywhere. Last, the lower
+   their height from the ground seen beside them; where a cell is occluded, a neighbour lying well
+   above the others (more than a plausible cross slope) is down-weighted, since objects and raised
+   strips lie above the ground; heights are finite everywhere. Last, the lower
    envelope (``lower_envelope``): every lidar return lies on or above the ground, so a cell's
    height is lowered to at most ``envelope_margin`` above its prototype (by at most
    ``envelope_max_depth``, so a stray point far below is not followed): ground seen under a truck
@@ -111,6 +113,11 @@ class GroundConfig:
       seed_tolerance: seed test ``|z + sensor_height| <= seed_tolerance`` before any ground.
       fuse_sectors, fuse_length: cross-sector precision-weighted fusion over ``|k| <= fuse_sectors``
         neighbouring sectors, weight ``exp(-0.5 (lateral distance / fuse_length)^2)``; 0 = off.
+      fuse_above_scale, fuse_iterations, fuse_above_min_std, fuse_above_slope: at cells whose own
+        posterior std exceeds ``fuse_above_min_std`` (not seen: occluded), the fusion is reweighted
+        ``fuse_iterations`` times, a neighbour lying above the fused height by more than
+        ``fuse_above_slope`` times its lateral distance being down-weighted (Cauchy weight, scale
+        ``fuse_above_scale`` standard deviations); 0 = off. See ``fuse_sectors``.
     Second pass and objects (see the module docstring, step 3):
       second_pass: gate every prototype again against the first posterior without it and refit.
       gate_min_below: the second pass's gate below is clipped to ``[gate_min_below,
@@ -153,6 +160,10 @@ class GroundConfig:
     seed_tolerance: float = 0.3
     fuse_sectors: int = 3
     fuse_length: float = 1.5
+    fuse_above_scale: float = 1.0
+    fuse_iterations: int = 2
+    fuse_above_min_std: float = 0.3
+    fuse_above_slope: float = 0.1
     plane_hypotheses: int = 128
     plane_samples: int = 4096
     plane_threshold: float = 0.15
@@ -167,7 +178,7 @@ class GroundConfig:
     obstacle_gate_up: float = 0.05
     second_pass: bool = True
     gate_min_below: float = 0.3
-    envelope_margin: float = 0.05
+    envelope_margin: float = 0.0
     envelope_max_depth: float = 0.5
 
     def __post_init__(self):
@@ -178,7 +189,8 @@ class GroundConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"GroundConfig.{name} must be > 0, got {getattr(self, name)}")
         for name in ("obstacle_height", "step_height", "obstacle_gate_up", "gate_min_below",
-                     "envelope_margin", "envelope_max_depth"):
+                     "envelope_margin", "envelope_max_depth", "fuse_above_scale",
+                     "fuse_iterations", "fuse_above_min_std", "fuse_above_slope"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"GroundConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.fuse_sectors < 0 or 2 * self.fuse_sectors >= self.num_sectors:
@@ -460,22 +472,49 @@ def fuse_sectors(heights, variance, centres, config: GroundConfig):
     ``|k| <= fuse_sectors`` sectors, ``lateral = centre * k * 2pi / S``. Cells deep in an occluded
     gap (large variance) thus take their height from the ground seen beside them.
 
+    With ``fuse_above_scale > 0``, at the cells whose own variance exceeds
+    ``fuse_above_min_std^2`` (no ground seen there: occluded, e.g. under an object), the average
+    is then reweighted ``fuse_iterations`` times: a neighbour whose height lies above the current
+    average by more than ``fuse_above_slope * lateral`` (a plausible cross slope), ``t`` standard
+    deviations beyond that (``t = excess / sqrt(variance + noise^2)``), keeps the weight
+    ``1 / (1 + (t / fuse_above_scale)^2)``; one below keeps its full weight. Objects and raised
+    strips lie above the ground, so beside an occluded cell a neighbour well above the others is
+    the less plausible ground under it. The variance returned is that of the plain average.
+
     Args/returns: heights, variance (S, B); centres (B,).
     """
     S = heights.shape[0]
     if config.fuse_sectors == 0:
         return heights, variance
-    num = jnp.zeros_like(heights)
-    den = jnp.zeros_like(heights)
     step = 2 * np.pi / S
-    for k in range(-config.fuse_sectors, config.fuse_sectors + 1):
-        lat = centres * (k * step)
-        w = jnp.exp(-0.5 * (lat / config.fuse_length) ** 2)[None, :]
-        h = jnp.roll(heights, -k, axis=0)
-        prec = w / (jnp.roll(variance, -k, axis=0) + config.noise_std**2)
-        num = num + prec * h
-        den = den + prec
-    return num / den, 1.0 / den
+    ks = range(-config.fuse_sectors, config.fuse_sectors + 1)
+    hs = [jnp.roll(heights, -k, axis=0) for k in ks]
+    vs = [jnp.roll(variance, -k, axis=0) + config.noise_std**2 for k in ks]
+    ws = [jnp.exp(-0.5 * (centres * (k * step) / config.fuse_length) ** 2)[None, :] for k in ks]
+
+    def average(robust):
+        num = jnp.zeros_like(heights)
+        den = jnp.zeros_like(heights)
+        for h, v, w, r in zip(hs, vs, ws, robust, strict=True):
+            prec = w * r / v
+            num = num + prec * h
+            den = den + prec
+        return num / den
+
+    ones = [1.0] * len(hs)
+    mean = average(ones)
+    unseen = variance > config.fuse_above_min_std**2
+    den_plain = sum(w / v for w, v in zip(ws, vs, strict=True))
+    if config.fuse_above_scale > 0:
+        for _ in range(config.fuse_iterations):
+            robust = []
+            for h, v, k in zip(hs, vs, ks, strict=True):
+                allow = config.fuse_above_slope * centres[None, :] * (abs(k) * step)
+                t = jnp.maximum(h - mean - allow, 0.0) / jnp.sqrt(v)
+                r = 1.0 / (1.0 + (t / config.fuse_above_scale) ** 2)
+                robust.append(jnp.where(unseen, r, 1.0))
+            mean = average(robust)
+    return mean, 1.0 / den_plain
 
 
 def lower_envelope(heights, proto_z, count, config: GroundConfig):

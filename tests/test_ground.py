@@ -4,6 +4,7 @@ jit / vmap, and the goals on the real KITTI frames."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -491,3 +492,51 @@ def test_fast_atan2_matches_numpy_everywhere():
     assert err.max() < 4e-7
     assert np.all(np.abs(got) <= np.float32(np.pi))
     assert float(ground.fast_atan2(jnp.float32(0.0), jnp.float32(-0.0))) == 0.0
+
+
+def test_fuse_sectors_down_weights_raised_neighbours_of_occluded_cells_only():
+    """NumPy reference of the reweighted fusion: at cells with own std > fuse_above_min_std, each
+    neighbour above the running average by more than fuse_above_slope * lateral is weighted by
+    1 / (1 + (excess / sqrt(var + noise^2) / scale)^2); seen cells keep the plain average. An
+    occluded cell between road (low) and a raised strip (high) ends nearer the road."""
+    rng = np.random.default_rng(1)
+    s_count, b_count = 10, 3
+    cfg = ground.GroundConfig(num_sectors=s_count, fuse_sectors=2, fuse_length=3.0,
+                              noise_std=0.05, fuse_above_scale=1.0, fuse_iterations=2,
+                              fuse_above_min_std=0.3, fuse_above_slope=0.1)
+    heights = rng.uniform(-2.0, -1.4, (s_count, b_count)).astype(np.float32)
+    variance = (10.0 ** rng.uniform(-3, 0, (s_count, b_count))).astype(np.float32)
+    centres = np.array([6.0, 15.0, 30.0], np.float32)
+    got_h, _ = (np.asarray(v) for v in ground.fuse_sectors(heights, variance, centres, cfg))
+    plain_cfg = dataclasses.replace(cfg, fuse_above_scale=0.0)
+    plain_h, _ = (np.asarray(v) for v in ground.fuse_sectors(heights, variance, centres,
+                                                              plain_cfg))
+    for s in range(s_count):
+        for b in range(b_count):
+            terms = []
+            for k in range(-2, 3):
+                t = (s + k) % s_count
+                lateral = float(centres[b]) * abs(k) * 2 * math.pi / s_count
+                w = math.exp(-0.5 * (lateral / 3.0) ** 2)
+                v = float(variance[t, b]) + 0.05**2
+                terms.append((float(heights[t, b]), v, w, lateral))
+            mean = sum(w / v * h for h, v, w, _ in terms) / sum(w / v for _, v, w, _ in terms)
+            if variance[s, b] > 0.3**2:
+                for _ in range(2):
+                    rw = [1.0 / (1.0 + (max(h - mean - 0.1 * lat, 0.0) / math.sqrt(v)) ** 2)
+                          for h, v, _, lat in terms]
+                    mean = (sum(r * w / v * h for r, (h, v, w, _) in zip(rw, terms, strict=True))
+                            / sum(r * w / v for r, (_, v, w, _) in zip(rw, terms, strict=True)))
+            assert got_h[s, b] == pytest.approx(mean, abs=2e-5), (s, b)
+    seen = variance <= 0.3**2
+    np.testing.assert_allclose(got_h[seen], plain_h[seen], atol=1e-6)
+    assert (got_h <= plain_h + 1e-6).all()  # only raised neighbours lose weight
+    # hand case: occluded sector 1 between road (sector 0, -2.3, precise) and a strip 0.8 m up
+    h2 = np.full((s_count, 1), -2.3, np.float32)
+    v2 = np.full((s_count, 1), 1e-3, np.float32)
+    h2[1:, 0] = [-1.8, -1.5] + [-1.5] * (s_count - 3)
+    v2[1, 0] = 1.0
+    c2 = np.array([3.0], np.float32)  # one sector = 1.9 m lateral
+    robust = float(np.asarray(ground.fuse_sectors(h2, v2, c2, cfg)[0])[1, 0])
+    plain = float(np.asarray(ground.fuse_sectors(h2, v2, c2, plain_cfg)[0])[1, 0])
+    assert robust < plain - 0.05  # moved towards the road, away from the strip

@@ -33,7 +33,7 @@ def test_fuse_sectors_is_the_precision_weighted_average_over_neighbours():
     rng = np.random.default_rng(0)
     s_count, b_count = 12, 5
     config = ground.GroundConfig(num_sectors=s_count, fuse_sectors=2, fuse_length=3.0,
-                                 noise_std=0.05)
+                                 noise_std=0.05, fuse_above_scale=0.0)
     heights = rng.uniform(-2.0, -1.4, (s_count, b_count)).astype(np.float32)
     variance = (10.0 ** rng.uniform(-4, 0, (s_count, b_count))).astype(np.float32)
     centres = np.array([4.0, 8.0, 12.0, 20.0, 35.0], np.float32)
