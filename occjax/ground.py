@@ -42,9 +42,9 @@ Polar GP model (``fit_ground`` -> ``PolarGround``), in the spirit of Chen et al.
    (filter and smoother, no gate) on the prototypes accepted by that gate.
 4. ``heights`` is the posterior mean at the bin centres, fused across neighbouring sectors by
    precision weighting (``fuse_sectors``, ``fuse_length``), so cells deep in an occluded gap take
-   their height from the ground seen beside them; where a cell is occluded, a neighbour lying well
-   above the others (more than a plausible cross slope) is down-weighted, since objects and raised
-   strips lie above the ground; heights are finite everywhere. Last, the lower
+   their height from the ground seen beside them (optionally, ``fuse_above_scale > 0``, with a
+   neighbour lying well above the others down-weighted at occluded cells, since objects and
+   raised strips lie above the ground); heights are finite everywhere. Last, the lower
    envelope (``lower_envelope``): every lidar return lies on or above the ground, so a cell's
    height is lowered to at most ``envelope_margin`` above its prototype (by at most
    ``envelope_max_depth``, so a stray point far below is not followed): ground seen under a truck
@@ -117,7 +117,9 @@ class GroundConfig:
         posterior std exceeds ``fuse_above_min_std`` (not seen: occluded), the fusion is reweighted
         ``fuse_iterations`` times, a neighbour lying above the fused height by more than
         ``fuse_above_slope`` times its lateral distance being down-weighted (Cauchy weight, scale
-        ``fuse_above_scale`` standard deviations); 0 = off. See ``fuse_sectors``.
+        ``fuse_above_scale`` standard deviations); 0 = off (the default). See ``fuse_sectors``.
+        ``fuse_above_scale=1`` with ``envelope_margin=0`` lowers the box-bottom error on real
+        scans a little (experiments/README.md, "Ground") and changes the training data.
     Second pass and objects (see the module docstring, step 3):
       second_pass: gate every prototype again against the first posterior without it and refit.
       gate_min_below: the second pass's gate below is clipped to ``[gate_min_below,
@@ -160,7 +162,7 @@ class GroundConfig:
     seed_tolerance: float = 0.3
     fuse_sectors: int = 3
     fuse_length: float = 1.5
-    fuse_above_scale: float = 1.0
+    fuse_above_scale: float = 0.0
     fuse_iterations: int = 2
     fuse_above_min_std: float = 0.3
     fuse_above_slope: float = 0.1
@@ -178,7 +180,7 @@ class GroundConfig:
     obstacle_gate_up: float = 0.05
     second_pass: bool = True
     gate_min_below: float = 0.3
-    envelope_margin: float = 0.0
+    envelope_margin: float = 0.05
     envelope_max_depth: float = 0.5
 
     def __post_init__(self):

@@ -45,7 +45,7 @@ from occjax.frame import SAMPLE_MODES, FrameSettings, process_frame
 
 # Part of the cache key: raised whenever the code computes other arrays for some frame under the
 # same settings, so a cache written by other code is never read (it has another key).
-CACHE_VERSION = 7
+CACHE_VERSION = 6
 PER_OBJECT = (
     "type",
     "occluded",
