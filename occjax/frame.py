@@ -69,7 +69,6 @@ from occjax.occlusion import (
     BoxRays,
     OccludedObject,
     OcclusionConfig,
-    RayPool,
     box_rays,
     candidate_rays,
     pack_objects,
@@ -283,38 +282,6 @@ def _ground(scan_xyz, scan_mask, key, *, ground_config, ground_method):
     ground_key, _ = jax.random.split(key)
     return fit_ground_model(
         scan_xyz, scan_mask, ground_config, key=ground_key, method=ground_method
-    )
-
-
-def chunk_rays(pool: RayPool, rows: np.ndarray, n_ray_slots: int) -> BoxRays:
-    """``occjax.occlusion.box_rays`` of the pool's rows ``rows`` (c,), computed on the host
-    (:func:`occlude_frame` compacts on the device instead; this is the NumPy twin).
-
-    The same compaction as the jitted ``box_rays`` (the first ``n_ray_slots`` rays of each box
-    in pool order, the same float32 values), in NumPy: it is a few milliseconds of indexing,
-    and as a compiled program it would need one per (pool rung, object rung) pair. ``pool``:
-    a RayPool on the host (``jax.device_get``). Returns host arrays.
-    """
-    rows = np.asarray(rows)
-    inside, near = np.asarray(pool.inside)[rows], np.asarray(pool.near)[rows]
-    first, last = np.asarray(pool.first)[rows], np.asarray(pool.last)[rows]
-    has_steps = first <= last
-    flags = inside | has_steps
-    count = np.where(has_steps, last - first + np.float32(1.0), np.float32(0.0))
-    out = np.zeros((len(rows), int(n_ray_slots), 8), np.float32)
-    table = np.asarray(pool.rays, np.float32)
-    for i in range(len(rows)):
-        idx = np.flatnonzero(flags[i])[:n_ray_slots]
-        k = len(idx)
-        out[i, :k, :4] = table[idx]
-        out[i, :k, 4] = first[i, idx]
-        out[i, :k, 5] = count[i, idx]
-        out[i, :k, 6] = inside[i, idx]
-        out[i, :k, 7] = near[i, idx]
-    return BoxRays(
-        rays=out,
-        n_cand=flags.sum(axis=1).astype(np.int32),
-        n_lost=np.asarray(pool.n_lost, np.int32)[rows],
     )
 
 

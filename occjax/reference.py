@@ -16,7 +16,7 @@ import numpy as np
 
 from occjax.data.boxes import points_in_boxes
 from occjax.ground import PlaneGround
-from occjax.occlusion import OcclusionConfig
+from occjax.occlusion import BoxRays, OcclusionConfig, RayPool
 
 
 def ground_height(model, xy: np.ndarray) -> np.ndarray:
@@ -94,3 +94,32 @@ def reference_counts(
         out[m, 2] = int(f[:, 5].sum()) if len(f) else 0
         out[m, 1] = len(f) - out[m, 2]
     return out
+
+
+def chunk_rays(pool: RayPool, rows: np.ndarray, n_ray_slots: int) -> BoxRays:
+    """``occjax.occlusion.box_rays`` of the pool's rows ``rows`` (c,) in NumPy: the reference
+    of the compaction ``occjax.frame.occlude_frame`` runs on the device (the first
+    ``n_ray_slots`` rays of each box in pool order, the same float32 values). ``pool``: a
+    RayPool on the host (``jax.device_get``). Returns host arrays.
+    """
+    rows = np.asarray(rows)
+    inside, near = np.asarray(pool.inside)[rows], np.asarray(pool.near)[rows]
+    first, last = np.asarray(pool.first)[rows], np.asarray(pool.last)[rows]
+    has_steps = first <= last
+    flags = inside | has_steps
+    count = np.where(has_steps, last - first + np.float32(1.0), np.float32(0.0))
+    out = np.zeros((len(rows), int(n_ray_slots), 8), np.float32)
+    table = np.asarray(pool.rays, np.float32)
+    for i in range(len(rows)):
+        idx = np.flatnonzero(flags[i])[:n_ray_slots]
+        k = len(idx)
+        out[i, :k, :4] = table[idx]
+        out[i, :k, 4] = first[i, idx]
+        out[i, :k, 5] = count[i, idx]
+        out[i, :k, 6] = inside[i, idx]
+        out[i, :k, 7] = near[i, idx]
+    return BoxRays(
+        rays=out,
+        n_cand=flags.sum(axis=1).astype(np.int32),
+        n_lost=np.asarray(pool.n_lost, np.int32)[rows],
+    )

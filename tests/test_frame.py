@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from occjax import frame as fr
+from occjax import reference
 from occjax.data.kitti import Calib, Frame, ObjectLabel
 from occjax.occlusion import (
     SOURCE_OBSTACLE,
@@ -133,7 +134,7 @@ def test_chunk_rays_compacts_the_first_rays_of_each_box_in_pool_order():
                    first=first, last=last, n_lost=np.array([0, 3, 1, 7], np.int32),
                    n_rays=np.zeros(m, np.int32), n_steps=np.zeros(m, np.int32))
     rows = np.array([2, 0, 3], np.int32)
-    got = fr.chunk_rays(pool, rows, slots)
+    got = reference.chunk_rays(pool, rows, slots)
     assert got.rays.shape == (3, slots, 8)
     for j, b in enumerate(rows):
         want = []

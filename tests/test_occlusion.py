@@ -29,7 +29,6 @@ from occjax.data.objects import pad_boxes, pad_scan
 from occjax.frame import (
     FrameSettings,
     box_groups,
-    chunk_rays,
     frame_key,
     object_capacities,
     object_chunks,
@@ -257,9 +256,9 @@ def test_frames_of_many_boxes_run_in_groups(real):
 
 def test_host_ray_compaction_equals_box_rays(real):
     """occlude_frame compacts every box's rays on the device once, with all the pool's slots,
-    and slices each chunk's rows to its slots (slice_box_rays); chunk_rays is the NumPy twin of
-    the compaction. Both give the arrays of the jitted box_rays of those rows, also where a box
-    has more rays than slots; a chunk's padding rows (from ``count`` on) are emptied."""
+    and slices each chunk's rows to its slots (slice_box_rays); reference.chunk_rays is the NumPy
+    twin of the compaction. Both give the arrays of the jitted box_rays of those rows, also where
+    a box has more rays than slots; a chunk's padding rows (from ``count`` on) are emptied."""
     frame, boxes, ground, _, _, _ = real["000010"]
     scan = pad_scan(frame.points)
     padded, box_mask = pad_boxes(boxes, 16)
@@ -273,7 +272,7 @@ def test_host_ray_compaction_equals_box_rays(real):
     every = jax.device_get(box_rays(pool, CFG.max_pool_rays))
     for slots in (64, 2048):
         want = jax.device_get(box_rays(sub, slots))
-        got = chunk_rays(host, rows, slots)
+        got = reference.chunk_rays(host, rows, slots)
         sliced = slice_box_rays(every, rows, slots)
         for name in BoxRays._fields:
             np.testing.assert_array_equal(getattr(got, name), getattr(want, name), name)
