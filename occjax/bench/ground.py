@@ -23,6 +23,7 @@ it to a file.
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import tempfile
 import time
@@ -33,6 +34,7 @@ import numpy as np
 
 from occjax import ground
 from occjax.bench.roots import default_kitti_root
+from occjax.config_fields import dataclass_from
 from occjax.data.boxes import box_bottom_z, labels_to_boxes
 from occjax.data.kitti import load_frame, read_velodyne
 from occjax.data.objects import list_frames
@@ -194,14 +196,21 @@ def main(argv: list[str] | None = None) -> int:
                     help="synthetic frames generated into a temporary directory (0: skip)")
     ap.add_argument("--synthetic-seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a GroundConfig field, repeatable (e.g. --set fuse_above_scale=1.0)")
     args = ap.parse_args(argv)
+    try:
+        overrides = {k.strip(): ast.literal_eval(v.strip())
+                     for k, _, v in (item.partition("=") for item in args.set)}
+    except (ValueError, SyntaxError) as err:
+        ap.error(f"--set {args.set}: FIELD=VALUE with a Python literal value ({err})")
 
     root = default_kitti_root(args.root)
     if root is None:
         print("no KITTI root found (use --root or $KITTI_ROOT)")
         return 2
     root = Path(root)
-    config = ground.GroundConfig()
+    config = dataclass_from(ground.GroundConfig, overrides, "--set")
     threshold = ground.DEFAULT_MASK_THRESHOLD if args.threshold is None else args.threshold
     key = jax.random.key(args.seed)
     fits = {
@@ -210,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     frames = list_frames(root, "training")
     results: dict = {"root": str(root), "frames": len(frames), "threshold": threshold,
-                     "max_range": args.max_range}
+                     "max_range": args.max_range, "ground_overrides": overrides}
 
     with tempfile.TemporaryDirectory(prefix="occjax-ground-bench-") as tmp:
         syn_root = None
