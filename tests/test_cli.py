@@ -61,8 +61,13 @@ def test_without_the_variable_nothing_is_armed(monkeypatch):
     from occjax import cli
 
     monkeypatch.delenv(cli.END_WITH_PARENT, raising=False)
-    cli.end_with_parent()  # would interrupt this process if it armed anything wrongly
-    assert cli.END_WITH_PARENT not in os.environ
+    cli.end_with_parent()
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        signo = ctypes.c_int(-1)
+        assert ctypes.CDLL(None).prctl(2, ctypes.byref(signo), 0, 0, 0) == 0  # PR_GET_PDEATHSIG
+        assert signo.value == 0  # no parent-death signal armed in this process
 
 
 def test_a_ctrl_c_while_a_tool_imports_is_the_one_interrupt_line():
