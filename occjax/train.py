@@ -215,12 +215,13 @@ def make_train_step(
         key = jax.random.fold_in(rng, state.step)
         k_aug, k_drop = jax.random.split(key)
         globals_ = batch.get("globals")
-        if globals_ is not None and globals_.shape[-1]:
-            points, globals_ = input_pipeline.augment(
-                k_aug, batch["points"], batch["mask"], augment, box_size=globals_
-            )
-        else:
-            points = input_pipeline.augment(k_aug, batch["points"], batch["mask"], augment)
+        with jax.named_scope("augment"):  # the parts of a profile (python -m occjax.bench train)
+            if globals_ is not None and globals_.shape[-1]:
+                points, globals_ = input_pipeline.augment(
+                    k_aug, batch["points"], batch["mask"], augment, box_size=globals_
+                )
+            else:
+                points = input_pipeline.augment(k_aug, batch["points"], batch["mask"], augment)
         labels = batch["labels"]
 
         def loss_fn(params):
@@ -228,22 +229,24 @@ def make_train_step(
                 model_def.train_graph, params, state.batch_stats, model_def.other, copy=True
             )
             logits, transform = _model_call(model, batch, points, globals_, k_drop)
-            ce = optax.softmax_cross_entropy_with_integer_labels(logits, labels)
-            w = weights[labels]
-            ce = jnp.sum(w * ce) / jnp.maximum(jnp.sum(w), 1e-12)
-            reg = (
-                jnp.zeros((), jnp.float32)
-                if transform is None
-                else feature_transform_regularizer(transform, regularizer_weight)
-            )
+            with jax.named_scope("loss"):
+                ce = optax.softmax_cross_entropy_with_integer_labels(logits, labels)
+                w = weights[labels]
+                ce = jnp.sum(w * ce) / jnp.maximum(jnp.sum(w), 1e-12)
+                reg = (
+                    jnp.zeros((), jnp.float32)
+                    if transform is None
+                    else feature_transform_regularizer(transform, regularizer_weight)
+                )
             return ce + reg, (logits, nnx.state(model, nnx.BatchStat), ce, reg)
 
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         (loss, (logits, new_stats, ce, reg)), grads = grad_fn(state.params)
-        updates, opt_state = tx.update(grads, state.opt_state, state.params)
-        if trainable is not None:
-            updates = jax.tree_util.tree_map(lambda u, m: u * m, updates, trainable)
-        params = optax.apply_updates(state.params, updates)
+        with jax.named_scope("optimizer"):
+            updates, opt_state = tx.update(grads, state.opt_state, state.params)
+            if trainable is not None:
+                updates = jax.tree_util.tree_map(lambda u, m: u * m, updates, trainable)
+            params = optax.apply_updates(state.params, updates)
         out = {
             "loss": loss,
             "ce": ce,

@@ -9,7 +9,7 @@ import pytest
 from flax import nnx
 from xla_options import XLA_DEFAULTS
 
-from occjax.models import PointNet, feature_transform_regularizer
+from occjax.models import PointNet, feature_transform_regularizer, pointnet
 
 
 def _count(model: nnx.Module, kind=nnx.Param) -> int:
@@ -472,3 +472,77 @@ def test_matmul_dtype_bfloat16_train_gradients_finite_f32():
 def test_matmul_dtype_invalid_raises(bad):
     with pytest.raises(ValueError, match="matmul_dtype must be one of float32, bfloat16"):
         PointNet(4, 5, width=0.125, matmul_dtype=bad, rngs=nnx.Rngs(0))
+
+
+# ------------------------------------------------------------------ pooled layer (matmul + max)
+
+
+def _dense_pool(h, w):
+    """The reference: the whole (B, N, C) product, then ``jnp.max`` (even split of ties)."""
+    return jnp.max(jnp.einsum("bnk,kc->bnc", h, w, precision="highest"), axis=1)
+
+
+@pytest.mark.parametrize("block_elements", [1 << 21, 3 * 16 * 10, 16 * 10])
+def test_matmul_max_pool_values_and_gradients_match_jnp_max(monkeypatch, block_elements):
+    """Whole batch, 3-sample and 1-sample blocks (the loop over blocks): the same max and the
+    same gradients as jnp.max of the materialised product (no ties in random data)."""
+    monkeypatch.setattr(pointnet, "POOL_BLOCK_ELEMENTS", block_elements)
+    rng = np.random.default_rng(0)
+    h = jnp.asarray(rng.normal(size=(6, 16, 5)).astype(np.float32))
+    w = jnp.asarray(rng.normal(size=(5, 10)).astype(np.float32))
+    g = jnp.asarray(rng.normal(size=(6, 10)).astype(np.float32))
+    out, vjp = jax.vjp(pointnet.matmul_max_pool, h, w)
+    ref, vjp_ref = jax.vjp(_dense_pool, h, w)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=1e-5, atol=1e-5)
+    for a, b in zip(vjp(g), vjp_ref(g), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+    # the argument of the max, by hand: the cotangent of w[:, c] is sum_b g[b, c] h[b, n_bc]
+    y = np.einsum("bnk,kc->bnc", np.asarray(h), np.asarray(w))
+    at = y.argmax(axis=1)
+    dw = np.zeros((5, 10), np.float32)
+    for b in range(6):
+        for c in range(10):
+            dw[:, c] += np.asarray(g)[b, c] * np.asarray(h)[b, at[b, c]]
+    np.testing.assert_allclose(np.asarray(vjp(g)[1]), dw, rtol=1e-5, atol=1e-5)
+
+
+def test_pool_block_is_the_largest_divisor_within_the_budget(monkeypatch):
+    monkeypatch.setattr(pointnet, "POOL_BLOCK_ELEMENTS", 100)
+    assert pointnet._pool_block(12, 5, 5) == 4  # 4 * 25 <= 100, 6 * 25 > 100
+    assert pointnet._pool_block(7, 5, 5) == 1  # prime: one sample a block
+    assert pointnet._pool_block(3, 20, 20) == 1  # one sample over the budget: still 1
+    monkeypatch.setattr(pointnet, "POOL_BLOCK_ELEMENTS", 1 << 21)
+    assert pointnet._pool_block(32, 512, 1024) == 4
+
+
+def test_matmul_max_pool_ties_between_copies_give_jnp_max_parameter_gradients():
+    """Padding copies (and duplicated points) tie: the one point that takes the gradient gives
+    the kernel the same cotangent as jnp.max's even split, and the copies' input cotangents
+    add up to the same total."""
+    rng = np.random.default_rng(1)
+    base = rng.normal(size=(3, 7, 4)).astype(np.float32)
+    h = np.concatenate([base, base[:, :1], base[:, :1], base[:, 3:4]], axis=1)  # 3 copies
+    h, w = jnp.asarray(h), jnp.asarray(rng.normal(size=(4, 9)).astype(np.float32))
+    g = jnp.asarray(rng.normal(size=(3, 9)).astype(np.float32))
+    (dh, dw) = jax.vjp(pointnet.matmul_max_pool, h, w)[1](g)
+    (dh_ref, dw_ref) = jax.vjp(_dense_pool, h, w)[1](g)
+    np.testing.assert_allclose(np.asarray(dw), np.asarray(dw_ref), rtol=1e-5, atol=1e-5)
+    # per sample, the cotangents of a point and its copies summed
+    groups = [[0, 7, 8], [3, 9]] + [[i] for i in (1, 2, 4, 5, 6)]
+    for grp in groups:
+        np.testing.assert_allclose(
+            np.asarray(dh)[:, grp].sum(1), np.asarray(dh_ref)[:, grp].sum(1), rtol=1e-5, atol=1e-5
+        )
+    assert np.abs(np.asarray(dh) - np.asarray(dh_ref)).max() > 0  # not an even split
+
+
+def test_matmul_max_pool_bf16_operands_accumulate_in_f32():
+    rng = np.random.default_rng(2)
+    h = jnp.asarray(rng.normal(size=(4, 8, 6)).astype(np.float32)).astype(jnp.bfloat16)
+    w = jnp.asarray(rng.normal(size=(6, 5)).astype(np.float32)).astype(jnp.bfloat16)
+    out, vjp = jax.vjp(pointnet.matmul_max_pool, h, w)
+    assert out.dtype == jnp.float32
+    ref = _dense_pool(h.astype(jnp.float32), w.astype(jnp.float32))
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=1e-6, atol=1e-6)
+    dh, dw = vjp(jnp.ones((4, 5), jnp.float32))
+    assert dh.dtype == dw.dtype == jnp.bfloat16

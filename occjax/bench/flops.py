@@ -48,17 +48,40 @@ def largest_matmul(stablehlo: str) -> dict[str, Any] | None:
     return best
 
 
-def compile_with_cost(jitted: Callable, *args) -> tuple[Callable, dict[str, Any]]:
+def compile_with_cost(
+    jitted: Callable, *args, count_context: Callable[[], Any] | None = None
+) -> tuple[Callable, dict[str, Any]]:
     """``jitted`` compiled ahead of time for ``args`` (the executable that is then timed) and
-    its cost: XLA's flop count of that executable and its largest matmul
-    (:func:`largest_matmul`)."""
+    its cost: XLA's flop count and the program's largest matmul (:func:`largest_matmul`).
+
+    XLA's cost analysis counts the body of a loop once, whatever its trip count. With
+    ``count_context`` (a context manager factory, e.g.
+    :func:`occjax.models.pointnet.unblocked_pools`), the flops and the largest matmul come
+    from the same function traced again inside that context (a program with the same
+    arithmetic and no loop over blocks), lowered but not compiled (``Lowered.cost_analysis``),
+    and ``flops_compiled`` keeps the executable's own count."""
     lowered = jitted.lower(*args)
     compiled = lowered.compile()
-    cost = compiled.cost_analysis()
+    flops = _flops(compiled.cost_analysis())
+    text = lowered.as_text()
+    out: dict[str, Any] = {"flops": flops}
+    if count_context is not None:
+        import jax
+
+        fun = getattr(jitted, "__wrapped__", jitted)
+        with count_context():  # a new function: traced again, not taken from a trace cache
+            counted = jax.jit(lambda *a: fun(*a)).lower(*args)
+            out["flops"] = _flops(counted.cost_analysis())
+            text = counted.as_text()
+        out["flops_compiled"] = flops
+    out["matmul"] = largest_matmul(text)
+    return compiled, out
+
+
+def _flops(cost) -> float:
     if isinstance(cost, list | tuple):  # older JAX: one dict per computation
         cost = cost[0] if cost else {}
-    flops = float((cost or {}).get("flops", float("nan")))
-    return compiled, {"flops": flops, "matmul": largest_matmul(lowered.as_text())}
+    return float((cost or {}).get("flops", float("nan")))
 
 
 def step_cost(jitted: Callable, *args) -> dict[str, Any]:
@@ -132,6 +155,8 @@ def cost_fields(cost: dict[str, Any], train_steps_per_s: float) -> dict[str, Any
     matmul = cost["matmul"]
     return {
         "flops_per_step": cost["flops"],
+        # XLA's count of the timed executable itself (a loop's body once), where it differs
+        **({"flops_compiled": cost["flops_compiled"]} if "flops_compiled" in cost else {}),
         "gflops_per_s": cost["flops"] * train_steps_per_s / 1e9,
         "matmul_shape": matmul_str(matmul),
         "matmul_flops": None if matmul is None else matmul["flops"],

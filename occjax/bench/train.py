@@ -3,7 +3,11 @@ DGCNN (``--model dgcnn``, JAX only) against occjax's PointNet.
 
 ``python -m occjax.bench train [--json] [--model pointnet|dgcnn] [--k 20] [--batch 32]
 [--points 512] [--input-dim 4] [--width 1.0] [--classes 7] [--steps N] [--repeats R]
-[--preset full|small] [--torch-impl linear|conv1d|both] [--matmul-dtype float32|bfloat16]``
+[--preset full|small] [--torch-impl linear|conv1d|both] [--matmul-dtype float32|bfloat16]
+[--profile]``
+
+``--profile`` times no PyTorch: it traces occjax's PointNet train step and prints where its time
+goes (:mod:`occjax.bench.train_profile`).
 
 What is timed, in one process on the same machine, after warm-up:
 
@@ -62,6 +66,7 @@ from typing import Any
 from occjax.bench.flops import cost_fields, cost_line, largest_matmul, matmul_peak_gflops, step_cost
 from occjax.bench.torch_pointnet import TorchRunner, torch_available
 from occjax.bench.train_dgcnn import print_dgcnn, run_dgcnn
+from occjax.bench.train_profile import print_profile, profile_step
 from occjax.bench.train_steps import (
     JaxRunner,
     machine_fields,
@@ -105,9 +110,36 @@ def _best(rates: dict[str, list[float]], impls: list[str], batch: int) -> dict[s
     return out
 
 
+def run_profile(args) -> dict[str, Any]:
+    """``--profile``: the breakdown of occjax's PointNet train step
+    (:func:`occjax.bench.train_profile.profile_step`), no PyTorch."""
+    import jax
+
+    pts, mask, labels = make_batch(0, args.batch, args.points, args.input_dim, args.classes)
+    runner = warm_up(JaxRunner(args, pts, mask, labels, model="pointnet"))
+    runner.train(args.warmup)
+    prof = profile_step(runner, steps=args.steps)
+    return {
+        "model": "pointnet",
+        "mode": "profile",
+        "matmul_dtype": getattr(args, "matmul_dtype", "float32"),
+        "batch": args.batch,
+        "points": args.points,
+        "input_dim": args.input_dim,
+        "width": args.width,
+        "classes": args.classes,
+        **prof,
+        **machine_fields(runner, usable_cpus()),
+        "versions": {"jax": jax.__version__},
+        "loadavg_1min": os.getloadavg()[0],
+    }
+
+
 def run(args) -> dict[str, Any]:
     if getattr(args, "model", "pointnet") == "dgcnn":
         return run_dgcnn(args)
+    if getattr(args, "profile", False):
+        return run_profile(args)
     import jax
     import torch
 
@@ -243,6 +275,12 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     )
     p.add_argument("--no-pipeline", action="store_true", help="skip timing the input pipeline")
     p.add_argument(
+        "--profile",
+        action="store_true",
+        help="pointnet: only the JAX train step, traced: where its time goes (parts of the "
+        "step, batch norm, pooled layers, forward / backward; occjax.bench.train_profile)",
+    )
+    p.add_argument(
         "--malloc",
         choices=("tuned", "default"),
         default="tuned",
@@ -263,6 +301,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         p.error("--warmup must be >= 0, --width > 0 and --k >= 1")
     if args.model == "dgcnn" and args.matmul_dtype != "float32":
         p.error("--matmul-dtype bfloat16 applies to --model pointnet only")
+    if args.model == "dgcnn" and args.profile:
+        p.error("--profile applies to --model pointnet only")
     return args
 
 
@@ -288,7 +328,7 @@ def _maybe_reexec(argv: list[str], malloc: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_args(argv)
-    if args.model == "pointnet" and not torch_available():
+    if args.model == "pointnet" and not args.profile and not torch_available():
         print(INSTALL_HINT, file=sys.stderr)
         return 2
     _maybe_reexec(argv, args.malloc)
@@ -299,6 +339,13 @@ def main(argv: list[str] | None = None) -> int:
     b = result
     if args.model == "dgcnn":
         print_dgcnn(b)
+        return 0
+    if args.profile:
+        print(
+            f"PointNet D={b['input_dim']} width={b['width']} batch={b['batch']} "
+            f"points={b['points']} on {b['device']} (load {b['loadavg_1min']:.2f})"
+        )
+        print_profile(b)
         return 0
     print(
         f"PointNet D={b['input_dim']} width={b['width']} batch={b['batch']} points={b['points']} "

@@ -21,6 +21,7 @@ import numpy as np
 
 from occjax.bench.flops import compile_with_cost
 from occjax.bench.torch_pointnet import AUGMENT, LEARNING_RATE, REGULARIZER_WEIGHT
+from occjax.models.pointnet import unblocked_pools
 
 # Dropout of each model as its paper trains it (the models' defaults).
 DROPOUT = {"pointnet": 0.3, "dgcnn": 0.5}
@@ -101,7 +102,11 @@ class JaxRunner:
         self.eval_batch = parallel.put_batch(mesh, {"points": pts, "mask": mask})
         # compiled ahead of time, once each: the executables timed are the ones whose cost is
         # reported
-        self.train_fn, self._cost = compile_with_cost(train_fn, self.state, self.batch, self.rng)
+        # (flops counted on the same step with PointNet's pooled layers in one block: XLA
+        # counts a loop's body once)
+        self.train_fn, self._cost = compile_with_cost(
+            train_fn, self.state, self.batch, self.rng, count_context=unblocked_pools
+        )
         self.eval_fn, _ = compile_with_cost(eval_fn, self.state, self.eval_batch)
         self.jax = jax
         self.device = str(jax.devices()[0].device_kind)

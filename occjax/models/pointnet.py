@@ -23,8 +23,13 @@ Speed (CPU): per-point batch norm is a per-channel affine map ``BN(x W + b) = x 
 each layer is one matmul with ``s`` folded into the kernel, plus bias and ReLU (the Linear bias
 folds into ``t``). The train-mode statistics come from the layer *input* (masked mean and
 centred covariance, ``var = w^T Cov(x) w``), never from a pass over the wide output, and the
-last layer of every shared MLP is pooled before the affine tail: ``max_n relu(y_n + t) =
-relu(max_n y_n + t)``; its custom VJP recomputes the arg-max indicator instead of storing it.
+last layer of every pooled shared MLP (the 1024-wide layers: nearly all of the FLOPs) is pooled
+before the affine tail: ``max_n relu(y_n + t) = relu(max_n y_n + t)``. That layer is
+:func:`matmul_max_pool`: its product is formed and max-pooled a block of samples at a time (the
+block stays in the cache; the (B, N, 1024) product is never stored), and its backward pass
+sends each (sample, channel)'s cotangent to the one point attaining the max, a gather and a
+scatter of rows instead of the two dense products of a (B * N, 1024) cotangent (the parameter
+gradients are those of ``jnp.max``, ties between padding copies included).
 ``tests/test_pointnet.py`` checks values and gradients against a naive, fully materialised
 implementation.
 
@@ -46,8 +51,9 @@ the T-Net transforms applied to the points, the FC layers, logits and loss all s
 default ``"float32"`` is the plain f32 ``h @ (W * s)``, bit for bit the model without the option.
 Under ``jax.grad`` only that forward product is a bf16 matmul: JAX's transpose of
 ``dot_general`` forms the two backward products (input and kernel cotangents) as f32 matmuls of
-the bf16-rounded operands and rounds the cotangents of the cast operands to bf16, so in a train
-step about a third of the shared-MLP FLOPs run in bf16 (all of them at inference).
+the bf16-rounded operands and rounds the cotangents of the cast operands to bf16 (the pooled
+layers' backward is the f32 gather / scatter of :func:`matmul_max_pool`, its cotangents rounded
+to bf16 the same way).
 Whether bf16 helps depends on the hardware: GPUs and CPUs with native bf16 dot units (AMX,
 AVX512-BF16) may gain; on a CPU without them XLA may emulate bf16 (convert to f32 around the
 dot) and be slower. Compare with ``python -m occjax.bench train --matmul-dtype bfloat16``
@@ -56,6 +62,8 @@ dot) and be slower. Compare with ``python -m occjax.bench train --matmul-dtype b
 """
 
 from __future__ import annotations
+
+import contextlib
 
 import jax
 import jax.numpy as jnp
@@ -70,6 +78,8 @@ __all__ = [
     "feature_transform_regularizer",
     "fill_padding",
     "linear_moments",
+    "matmul_max_pool",
+    "unblocked_pools",
     "pool_max",
     "scaled_width",
     "BN_MOMENTUM",
@@ -166,6 +176,107 @@ def _pool_max_bwd(res, g):
 
 
 pool_max.defvjp(_pool_max_fwd, _pool_max_bwd)
+
+
+
+# Elements of one block of a pooled layer's (samples, N, C) product (8 MiB of f32): the product
+# is formed and pooled one block of samples at a time, so it stays in the cache instead of
+# being written to and read back from memory as one (B, N, C) array.
+POOL_BLOCK_ELEMENTS = 1 << 21
+
+
+@contextlib.contextmanager
+def unblocked_pools():
+    """Within it, :func:`matmul_max_pool` traces as one block (no loop over blocks of
+    samples): the same arithmetic, for counting a program's flops (XLA counts a loop's body
+    once). Not thread-safe; for tracing only."""
+    global POOL_BLOCK_ELEMENTS
+    saved, POOL_BLOCK_ELEMENTS = POOL_BLOCK_ELEMENTS, 1 << 62
+    try:
+        yield
+    finally:
+        POOL_BLOCK_ELEMENTS = saved
+
+
+def _pool_block(b: int, n: int, c: int) -> int:
+    """Samples per block of :func:`matmul_max_pool`: the largest divisor of ``b`` whose block
+    of ``(samples, n, c)`` products holds at most :data:`POOL_BLOCK_ELEMENTS` (at least 1)."""
+    per_sample = max(1, n * c)
+    best = 1
+    for s in range(1, b + 1):
+        if b % s == 0 and s * per_sample <= POOL_BLOCK_ELEMENTS:
+            best = s
+    return best
+
+
+def _blocked_pool(h: jax.Array, w: jax.Array, with_index: bool):
+    """max_n (h @ w) per sample, (B, C) f32, and with ``with_index`` the (B, C) int32 index of
+    a point attaining it (the last one), one block of samples at a time."""
+    b, n, k = h.shape
+    c = w.shape[1]
+    s = _pool_block(b, n, c)
+    points = jnp.arange(n, dtype=jnp.float32)  # exact for n < 2**24
+
+    def block(hb):
+        y = jax.lax.dot_general(
+            hb.reshape(s * n, k), w, (((1,), (0,)), ((), ())),
+            preferred_element_type=jnp.float32,
+        ).reshape(s, n, c)
+        ymax = jnp.max(y, axis=1)
+        if not with_index:
+            return ymax
+        at = jnp.max(jnp.where(y == ymax[:, None, :], points[None, :, None], -1.0), axis=1)
+        # -1 only where the max is NaN (no entry equals it): any point, the gradient is NaN
+        return ymax, jnp.clip(at, 0, n - 1).astype(jnp.int32)
+
+    if s == b:
+        out = block(h)
+    else:
+        out = jax.lax.map(block, h.reshape(b // s, s, n, k))
+        out = jax.tree.map(lambda x: x.reshape(b, c), out)
+    return out
+
+
+@jax.custom_vjp
+def matmul_max_pool(h: jax.Array, w: jax.Array) -> jax.Array:
+    """``max_n (h @ w)``: (B, N, K), (K, C) -> (B, C) f32, the product accumulated in f32
+    (``preferred_element_type``; ``h`` and ``w`` may be bf16) and never stored whole.
+
+    The gradient is that of ``jnp.max(h @ w, axis=1)`` routed through one point per (sample,
+    channel): the (last) point attaining the max. Without ties that is exactly ``jnp.max``'s
+    gradient; a tie between copies of the same point (:func:`fill_padding`'s padding, duplicated
+    points) gives the same parameter gradients as ``jnp.max``'s even split, since the copies
+    have the same Jacobians (only which copy receives the input cotangent differs). The
+    backward pass is then a gather and a scatter of rows instead of two dense
+    (B * N, C) x K products: ``dw[:, c] = sum_b g[b, c] h[b, n_bc]`` and
+    ``dh[b, n_bc] += g[b, c] w[:, c]``.
+    """
+    return _blocked_pool(h, w, with_index=False)
+
+
+def _matmul_max_pool_fwd(h, w):
+    ymax, at = _blocked_pool(h, w, with_index=True)
+    return ymax, (h, w, at)
+
+
+def _matmul_max_pool_bwd(res, g):
+    h, w, at = res
+    b, n, k = h.shape
+    g = g.astype(jnp.float32)
+    # dw: the input row of each (sample, channel)'s max point, weighted by its cotangent
+    rows = (at + (jnp.arange(b, dtype=jnp.int32) * n)[:, None]).reshape(-1)
+    h_at = jnp.take(h.reshape(b * n, k), rows, axis=0).reshape(b, -1, k)
+    dw = jnp.einsum("bck,bc->kc", h_at.astype(jnp.float32), g)
+    # dh: the (B, C, K) rows g[b, c] w[:, c] added at their max points (formed once, not
+    # inside the scatter's per-row loop)
+    rows_bc = g[:, :, None] * w.T.astype(jnp.float32)[None]
+
+    dh = jnp.zeros((b * n, k), jnp.float32).at[rows].add(rows_bc.reshape(-1, k))
+    dh = dh.reshape(b, n, k)
+    return dh.astype(h.dtype), dw.astype(w.dtype)
+
+
+matmul_max_pool.defvjp(_matmul_max_pool_fwd, _matmul_max_pool_bwd)
 
 
 def fill_padding(points: jax.Array, mask: jax.Array) -> jax.Array:
@@ -265,19 +376,21 @@ class SharedMLP(nnx.Module):
         last = len(self.linears) - 1
         for i, (linear, norm) in enumerate(zip(self.linears, self.norms, strict=True)):
             kernel = linear.kernel[...]
-            s, t = norm.affine(h, valid, kernel, linear.bias[...])
+            with jax.named_scope("batch_norm"):
+                s, t = norm.affine(h, valid, kernel, linear.bias[...])
+            lhs, rhs = h, kernel * s
+            if self.matmul_dtype != "float32":
+                lhs, rhs = lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16)
+            if pool and i == last:
+                with jax.named_scope("pooled_layer"):
+                    pooled = jax.nn.relu(matmul_max_pool(lhs.reshape(b, n, -1), rhs) + t)
+                    return jnp.where(jnp.any(mask, axis=1)[:, None], pooled, 0.0)
             if self.matmul_dtype == "float32":
-                y = h @ (kernel * s)
+                y = lhs @ rhs
             else:
                 y = jax.lax.dot_general(
-                    h.astype(jnp.bfloat16),
-                    (kernel * s).astype(jnp.bfloat16),
-                    (((1,), (0,)), ((), ())),
-                    preferred_element_type=jnp.float32,
+                    lhs, rhs, (((1,), (0,)), ((), ())), preferred_element_type=jnp.float32
                 )
-            if pool and i == last:
-                pooled = jax.nn.relu(pool_max(y.reshape(b, n, -1)) + t)
-                return jnp.where(jnp.any(mask, axis=1)[:, None], pooled, 0.0)
             h = jax.nn.relu(y + t)
         return h.reshape(b, n, -1)
 
@@ -418,18 +531,26 @@ class PointNet(nnx.Module):
         # Padded points become copies of valid ones: garbage (even NaN) never enters.
         points = fill_padding(points.astype(jnp.float32), mask)
 
-        input_transform = self.input_tnet(points, mask)  # (B, D, D)
-        x = jnp.einsum("bnd,bde->bne", points, input_transform)
-        x = self.mlp1(x, mask)
+        # named scopes: the parts of a profile (python -m occjax.bench train --profile)
+        with jax.named_scope("input_tnet"):
+            input_transform = self.input_tnet(points, mask)  # (B, D, D)
+        with jax.named_scope("transforms"):
+            x = jnp.einsum("bnd,bde->bne", points, input_transform)
+        with jax.named_scope("mlp1"):
+            x = self.mlp1(x, mask)
 
-        feature_transform = self.feature_tnet(x, mask)  # (B, F, F)
-        x = jnp.einsum("bnf,bfg->bng", x, feature_transform)
-        g = self.mlp2(x, mask, pool=True)
+        with jax.named_scope("feature_tnet"):
+            feature_transform = self.feature_tnet(x, mask)  # (B, F, F)
+        with jax.named_scope("transforms"):
+            x = jnp.einsum("bnf,bfg->bng", x, feature_transform)
+        with jax.named_scope("mlp2"):
+            g = self.mlp2(x, mask, pool=True)
         if self.global_dim:
             if global_features is None or global_features.shape != (g.shape[0], self.global_dim):
                 raise ValueError(f"global_features must be (B, {self.global_dim})")
             g = jnp.concatenate([g, global_features.astype(jnp.float32)], axis=-1)
-        logits = self.classifier(self.head(g, dropout_key))
+        with jax.named_scope("head"):
+            logits = self.classifier(self.head(g, dropout_key))
         return logits, feature_transform
 
     def input_transform(self, points: jax.Array, mask: jax.Array) -> jax.Array:
