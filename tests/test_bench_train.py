@@ -282,3 +282,76 @@ def test_torch_twin_computes_the_same_function(impl):
     np.testing.assert_allclose(
         (np.asarray(jvar) - 0.9) * n / (n - 1), tvar - 0.9, rtol=1e-3, atol=1e-5
     )
+
+
+def test_cost_counts_a_loop_of_blocks_with_its_count_context():
+    """XLA counts a loop's body once: a product in 4 blocks of a lax.map counts as one block;
+    traced again inside count_context (one block, the same arithmetic) it counts in full."""
+    import contextlib
+
+    blocks = {"n": 4}
+
+    @contextlib.contextmanager
+    def one_block():
+        blocks["n"] = 1
+        try:
+            yield
+        finally:
+            blocks["n"] = 4
+
+    def f(a, b):
+        n = blocks["n"]
+        return jax.lax.map(lambda x: x @ b, a.reshape(n, -1, a.shape[1])).reshape(-1, b.shape[1])
+
+    a, b = jnp.ones((64, 32)), jnp.ones((32, 48))
+    full = 2 * 64 * 48 * 32
+    plain = flops.step_cost(jax.jit(f), a, b)
+    assert plain["flops"] < 0.5 * full  # the body (16 rows) once
+    _, counted = flops.compile_with_cost(jax.jit(f), a, b, count_context=one_block)
+    assert counted["flops"] >= full and counted["flops"] < 1.1 * full
+    assert counted["flops_compiled"] == pytest.approx(plain["flops"])
+    assert counted["matmul"]["lhs"] == (64, 32) and blocks["n"] == 4
+
+
+def test_profile_classifies_ops_by_their_named_scopes():
+    from occjax.bench.train_profile import classify
+
+    assert classify("jit(train_step)/transpose(jvp(mlp2))/pooled_layer/while") == (
+        "mlp2",
+        "pooled_layer",
+        "backward",
+    )
+    assert classify("jit(train_step)/jvp(input_tnet)/batch_norm/mul") == (
+        "input_tnet",
+        "batch_norm",
+        "forward",
+    )
+    assert classify("jit(train_step)/jvp(feature_tnet)/dot_general") == (
+        "feature_tnet",
+        "layers",
+        "forward",
+    )
+    assert classify("jit(train_step)/optimizer/add") == ("optimizer", "", "")
+    assert classify("jit(train_step)/augment/jit(_normal)/erf_inv") == ("augment", "", "")
+    assert classify("jit(train_step)/transpose(jvp(head))/dot_general") == (
+        "head",
+        "",
+        "backward",
+    )
+    assert classify("jit(train_step)/add") == ("other", "", "")
+
+
+def test_profile_smoke_json(capsys):
+    """--profile: no PyTorch needed; every part of the step is found and the parts add up."""
+    argv = ["--profile", "--json", "--width", "0.125", "--batch", "4", "--points", "32"]
+    assert bench.main(argv + ["--steps", "2", "--warmup", "0"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["mode"] == "profile" and out["step_ms"] > 0
+    assert sum(r["share"] for r in out["parts"]) == pytest.approx(1.0)
+    assert sum(r["ms_per_step"] for r in out["parts"]) == pytest.approx(out["step_ms"])
+    found = {r["part"] for r in out["parts"]}
+    for part in ("input_tnet", "mlp1", "feature_tnet", "mlp2", "head", "optimizer", "augment"):
+        assert part in found, (part, found)
+    pooled = {(r["part"], r["pass"]) for r in out["parts"] if r["subpart"] == "pooled_layer"}
+    assert ("mlp2", "forward") in pooled and ("mlp2", "backward") in pooled
+    assert out["top_ops"] and out["top_ops"][0]["share"] > 0
