@@ -75,7 +75,8 @@ class Kalman(NamedTuple):
 
     Heights are relative to the prior mean ``-sensor_height``. mf, mp, ms: (height, slope) means
     filtered, predicted (before the step's observation) and smoothed; pf, pp, ps: covariances
-    (c00, c01, c11); a: transitions into each step (a00, a01, a10, a11); acc: accepted.
+    (c00, c01, c11); a: transitions into each step (a00, a01, a10, a11); acc: accepted;
+    flagged: rejected by the gated filter's ``bound`` (all False without one).
     """
 
     mf: tuple
@@ -86,12 +87,18 @@ class Kalman(NamedTuple):
     ps: tuple
     a: tuple
     acc: jax.Array
+    flagged: jax.Array
 
 
-def kalman(loc, yz, om, config: GPSettings, gate: bool) -> Kalman:
+def kalman(loc, yz, om, config: GPSettings, gate: bool, bound=None) -> Kalman:
     """Kalman filter (near to far, optionally gated) and RTS smoother over the leading axis.
 
     loc: (T, ...) ranges; yz: (T, ...) heights minus the prior mean; om: (T, ...) observations.
+    bound: with ``gate``, optionally ``bound(loc_t, height, var, known) -> (...)``: an upper
+    bound on an observation at step t from the predictions of the whole batch at that step
+    (``height``, ``var``: (...) predicted height and its variance before step t's observations;
+    ``known``: (...) bool the batch element has accepted an observation before; ``+inf`` = no
+    bound). An observation above it is rejected, and marked in ``Kalman.flagged``.
     """
     nvar = config.noise_std**2
     batch = loc.shape[1:]
@@ -102,7 +109,7 @@ def kalman(loc, yz, om, config: GPSettings, gate: bool) -> Kalman:
 
     def fwd(carry, xs):
         m, p, known = carry
-        a, q, y, o = xs
+        a, q, y, o, loc_t = xs
         mp, pp = _predict(m, p, a, q)
         s = pp[0] + nvar
         v = y - mp[0]
@@ -112,18 +119,23 @@ def kalman(loc, yz, om, config: GPSettings, gate: bool) -> Kalman:
             g_down = jnp.clip(g, config.gate_min, config.gate_max_below)
             seed = jnp.abs(y) <= config.seed_tolerance
             acc = o & jnp.where(known, (v <= g_up) & (v >= -g_down), seed)
+            flag = jnp.zeros_like(acc)
+            if bound is not None:
+                flag = acc & (y > bound(loc_t, mp[0], pp[0], known))
+                acc = acc & ~flag
         else:
             acc = o
+            flag = jnp.zeros_like(o)
         k0, k1 = pp[0] / s, pp[1] / s
         vv = jnp.where(acc, v, 0.0)
         mf = (mp[0] + k0 * vv, mp[1] + k1 * vv)
         w = jnp.where(acc, s, 0.0)
         pf = (pp[0] - k0 * k0 * w, pp[1] - k0 * k1 * w, pp[2] - k1 * k1 * w)
-        return (mf, pf, known | acc), (mf, pf, mp, pp, acc)
+        return (mf, pf, known | acc), (mf, pf, mp, pp, acc, flag)
 
     p0 = (zeros + config.height_std**2, zeros, zeros + config.slope_std**2)
     init = ((zeros, zeros), p0, jnp.zeros(batch, bool))
-    _, (mf, pf, mp, pp, acc) = jax.lax.scan(fwd, init, (a, q, yz, om))
+    _, (mf, pf, mp, pp, acc, flagged) = jax.lax.scan(fwd, init, (a, q, yz, om, loc))
 
     # smoother gains G_k = Pf_k A_{k+1}^T Pp_{k+1}^-1, all at once (they need no data)
     gain = _rts_gain(tuple(x[:-1] for x in pf), tuple(x[1:] for x in a),
@@ -145,7 +157,7 @@ def kalman(loc, yz, om, config: GPSettings, gate: bool) -> Kalman:
     _, (ms, ps) = jax.lax.scan(bwd, last, xs, reverse=True)
     ms = tuple(jnp.concatenate([x, y[None]], axis=0) for x, y in zip(ms, last[0], strict=True))
     ps = tuple(jnp.concatenate([x, y[None]], axis=0) for x, y in zip(ps, last[1], strict=True))
-    return Kalman(mf, pf, mp, pp, ms, ps, a, acc)
+    return Kalman(mf, pf, mp, pp, ms, ps, a, acc, flagged)
 
 
 def _rts_gain(pf, a, pp):

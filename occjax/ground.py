@@ -22,7 +22,14 @@ Polar GP model (``fit_ground`` -> ``PolarGround``), in the spirit of Chen et al.
    gate ``gate_sigmas * predictive std`` of the GP prediction (clipped to ``[gate_min, gate_max]``
    above and ``[gate_min, gate_max_below]`` below: obstacles lie above the ground, so lower points
    are more plausibly ground); until a sector has accepted any ground the seed test
-   ``|z + sensor_height| <= seed_tolerance`` is used instead. A Rauch-Tung-Striebel smoothing pass
+   ``|z + sensor_height| <= seed_tolerance`` is used instead. The sectors are filtered side by
+   side, so each prototype (seed or not) is also checked against the ground of the sectors beside
+   it (``lateral_bound``, ``lateral_sectors > 0``): it is rejected when it rises above the
+   ground predicted there, from the ground they accepted at nearer ranges, by more than
+   ``lateral_margin + lateral_slope * d`` (``d`` the lateral distance). A car's side or
+   underside seen beyond a gap rises abruptly from the road beside it; a hill or a verge rises
+   steadily, a curb or a sidewalk by less than the margin. Such rejected prototypes count as
+   object cells in the second pass. A Rauch-Tung-Striebel smoothing pass
    turns this into the exact GP posterior given every accepted prototype (ground beyond an
    occluded gap informs the gap too).
    Second pass (``second_pass``, ``occjax.gp.refit``; ``occjax.gp.ground_profile`` for one
@@ -42,11 +49,11 @@ Polar GP model (``fit_ground`` -> ``PolarGround``), in the spirit of Chen et al.
    (filter and smoother, no gate) on the prototypes accepted by that gate.
 4. ``heights`` is the posterior mean at the bin centres, fused across neighbouring sectors by
    precision weighting (``fuse_sectors``, ``fuse_length``), so cells deep in an occluded gap take
-   their height from the ground seen beside them (optionally, ``fuse_above_scale > 0``, with a
-   neighbour lying well above the others down-weighted at occluded cells, since objects and
+   their height from the ground seen beside them (with ``fuse_above_scale > 0``, the default,
+   a neighbour lying well above the others is down-weighted at occluded cells, since objects and
    raised strips lie above the ground); heights are finite everywhere. Last, the lower
    envelope (``lower_envelope``): every lidar return lies on or above the ground, so a cell's
-   height is lowered to at most ``envelope_margin`` above its prototype (by at most
+   height is lowered to at most ``envelope_margin`` (default 0) above its prototype (by at most
    ``envelope_max_depth``, so a stray point far below is not followed): ground seen under a truck
    that the 1-D profile rejected as a step down still holds the ground down there. ``valid`` marks
    cells whose prototype was accepted as ground.
@@ -117,9 +124,7 @@ class GroundConfig:
         posterior std exceeds ``fuse_above_min_std`` (not seen: occluded), the fusion is reweighted
         ``fuse_iterations`` times, a neighbour lying above the fused height by more than
         ``fuse_above_slope`` times its lateral distance being down-weighted (Cauchy weight, scale
-        ``fuse_above_scale`` standard deviations); 0 = off (the default). See ``fuse_sectors``.
-        ``fuse_above_scale=1`` with ``envelope_margin=0`` lowers the box-bottom error on real
-        scans a little (experiments/README.md, "Ground") and changes the training data.
+        ``fuse_above_scale`` standard deviations); 0 = off. See ``fuse_sectors``.
     Second pass and objects (see the module docstring, step 3):
       second_pass: gate every prototype again against the first posterior without it and refit.
       gate_min_below: the second pass's gate below is clipped to ``[gate_min_below,
@@ -131,6 +136,13 @@ class GroundConfig:
         prototype of its 8 neighbouring cells is a step up from the ground around it.
       obstacle_gate_up: the second pass accepts either kind of cell only up to this far above
         its leave-one-out posterior; ``>= gate_max`` turns the rule off.
+      lateral_sectors, lateral_slope, lateral_margin, lateral_max_std: the first pass rejects a
+        prototype lying more than ``lateral_margin + lateral_slope * d`` above the height
+        predicted at its range in any sector ``1 <= |k| <= lateral_sectors`` away (``d = r * |k|
+        * 2pi / S``, the lateral distance) that has accepted ground and whose predictive std
+        there is at most ``lateral_max_std`` (``lateral_bound``); 0 sectors = off. The margin
+        is the highest curb of the synthetic streets (0.2 m); with the slope, a steeper cross
+        slope (a verge) passes as long as its rise over ``d`` stays within the margin.
       envelope_margin, envelope_max_depth: the final heights are lowered to at most
         ``envelope_margin`` above each non-empty cell's prototype, where that lowers them by at most
         ``envelope_max_depth`` (0 = off).
@@ -162,7 +174,7 @@ class GroundConfig:
     seed_tolerance: float = 0.3
     fuse_sectors: int = 3
     fuse_length: float = 1.5
-    fuse_above_scale: float = 0.0
+    fuse_above_scale: float = 1.0
     fuse_iterations: int = 2
     fuse_above_min_std: float = 0.3
     fuse_above_slope: float = 0.1
@@ -180,8 +192,12 @@ class GroundConfig:
     obstacle_gate_up: float = 0.05
     second_pass: bool = True
     gate_min_below: float = 0.3
-    envelope_margin: float = 0.05
+    envelope_margin: float = 0.0
     envelope_max_depth: float = 0.5
+    lateral_sectors: int = 3
+    lateral_slope: float = 0.1
+    lateral_margin: float = 0.2
+    lateral_max_std: float = 0.1
 
     def __post_init__(self):
         for name in ("num_sectors", "num_bins", "plane_hypotheses", "plane_samples"):
@@ -195,6 +211,16 @@ class GroundConfig:
                      "fuse_iterations", "fuse_above_min_std", "fuse_above_slope"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"GroundConfig.{name} must be >= 0, got {getattr(self, name)}")
+        for name, value in (("lateral_slope", self.lateral_slope),
+                            ("lateral_margin", self.lateral_margin),
+                            ("lateral_max_std", self.lateral_max_std)):
+            if not value >= 0:
+                raise ValueError(f"GroundConfig.{name} must be >= 0, got {value}")
+        if self.lateral_sectors < 0 or 2 * self.lateral_sectors >= self.num_sectors:
+            raise ValueError(
+                f"GroundConfig.lateral_sectors={self.lateral_sectors} must be in "
+                "[0, num_sectors / 2)"
+            )
         if self.fuse_sectors < 0 or 2 * self.fuse_sectors >= self.num_sectors:
             raise ValueError(
                 f"GroundConfig.fuse_sectors={self.fuse_sectors} must be in [0, num_sectors / 2)"
@@ -450,6 +476,33 @@ def obstacle_cells(proto_z, count, n_high, config: GroundConfig):
     return has & (tall | step)
 
 
+def lateral_bound(num_sectors: int, config: GroundConfig):
+    """The first pass's bound from the sectors beside each one (``gp.kalman``'s ``bound``).
+
+    At each range step, a sector's prototype may lie at most ``lateral_margin +
+    lateral_slope * d`` above the ground predicted (from the ground accepted at nearer ranges)
+    in any sector ``1 <= |k| <= lateral_sectors`` away (wrapping) that has accepted ground and
+    whose predictive std there is at most ``lateral_max_std``; ``d = r * |k| * 2pi / S`` is the
+    lateral distance at the prototype's range ``r``. A car's side or underside seen beyond a gap
+    rises abruptly from the road beside it; ground (a hill, a verge) rises steadily, and a curb or
+    a sidewalk rises by less than the margin. ``+inf`` where no neighbour qualifies.
+    """
+    K = config.lateral_sectors
+    step = 2 * np.pi / num_sectors
+
+    def bound(r, height, var, known):
+        ok = known & (var <= config.lateral_max_std**2)
+        ref = jnp.where(ok, height, jnp.inf)
+        ub = jnp.full(height.shape, jnp.inf, jnp.float32)
+        for k in range(1, K + 1):
+            slack = config.lateral_margin + config.lateral_slope * r * (k * step)
+            for sign in (-1, 1):
+                ub = jnp.minimum(ub, jnp.roll(ref, -sign * k, axis=0) + slack)
+        return ub
+
+    return bound
+
+
 def _fit_sectors(proto_r, proto_z, has, centres, config: GroundConfig, obstacle=None):
     """(S, B) prototypes (and obstacle flags) -> heights, valid, variance (S, B) at the bin
     centres. The chain of each sector starts with the prior at the first bin's centre or
@@ -463,7 +516,13 @@ def _fit_sectors(proto_r, proto_z, has, centres, config: GroundConfig, obstacle=
     no = jnp.zeros((S, 1), bool)
     om = jnp.concatenate([no, has], axis=1).T
     ob = None if obstacle is None else jnp.concatenate([no, obstacle], axis=1).T
-    k = gp.refit(loc, yz, om, ob, gp.kalman(loc, yz, om, config, gate=True), config)
+    bound = lateral_bound(S, config) if config.lateral_sectors > 0 else None
+    first = gp.kalman(loc, yz, om, config, gate=True, bound=bound)
+    if ob is not None and bound is not None:
+        # prototypes rejected for rising abruptly above the ground beside them are object cells
+        # in the second pass too (gated at ``obstacle_gate_up``)
+        ob = ob | first.flagged
+    k = gp.refit(loc, yz, om, ob, first, config)
     h, v = gp.posterior_at(k, loc, centres, config)
     return h.T - config.sensor_height, k.acc[1:].T, v.T
 
@@ -545,6 +604,9 @@ def fit_ground(points, mask=None, config: GroundConfig = GroundConfig()) -> Pola
     has = count > 0
     obstacle = obstacle_cells(proto_z, count, n_high, config)
     heights, valid, var = _fit_sectors(proto_r, proto_z, has, centres, config, obstacle)
+    # stored once: XLA:CPU would otherwise recompute the posterior inside each of the fusion's
+    # (2 fuse_sectors + 1) * (fuse_iterations + 1) neighbour terms
+    heights, var = materialize((heights, var), count[0, 0])
     heights, var = fuse_sectors(heights, var, centres, config)
     heights = lower_envelope(heights, proto_z, count, config)
     return PolarGround(

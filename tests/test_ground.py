@@ -540,3 +540,95 @@ def test_fuse_sectors_down_weights_raised_neighbours_of_occluded_cells_only():
     robust = float(np.asarray(ground.fuse_sectors(h2, v2, c2, cfg)[0])[1, 0])
     plain = float(np.asarray(ground.fuse_sectors(h2, v2, c2, plain_cfg)[0])[1, 0])
     assert robust < plain - 0.05  # moved towards the road, away from the strip
+
+
+def test_kalman_bound_rejects_and_flags_only_above_it():
+    """``gp.kalman``'s ``bound`` (the hook of the lateral rule): an observation above the bound
+    computed from the batch's predictions is rejected and flagged; one below it is accepted as
+    without the bound. Here profile 1's bound is profile 0's predicted height + 0.2 m (the gate
+    along range is widened to 0.3 m, so that it passes every step)."""
+    cfg = dataclasses.replace(ground.GroundConfig(), gate_min=0.3)
+    loc = np.tile(np.arange(3.0, 20.0, 1.0, dtype=np.float32)[:, None], (1, 2))
+    yz = np.zeros_like(loc)
+    yz[8:, 1] = 0.25  # profile 1 steps up 0.25 m ...
+    yz[12:, 1] = 0.15  # ... then 0.15 m
+    om = np.ones_like(loc, bool)
+
+    def bound(r, height, var, known):
+        return jnp.stack([jnp.full_like(height[0], jnp.inf), height[0] + 0.2])
+
+    free = gp.kalman(jnp.asarray(loc), jnp.asarray(yz), jnp.asarray(om), cfg, gate=True)
+    bounded = gp.kalman(jnp.asarray(loc), jnp.asarray(yz), jnp.asarray(om), cfg, gate=True,
+                        bound=bound)
+    assert np.asarray(free.acc).all()
+    flagged = np.asarray(bounded.flagged)
+    expect = np.zeros_like(flagged)
+    expect[8:12, 1] = True
+    np.testing.assert_array_equal(flagged, expect)
+    np.testing.assert_array_equal(np.asarray(bounded.acc), ~expect)
+
+
+def _lateral_scene(kind: str):
+    """Lidar-like rings (0.25 deg apart, |azimuth| < 40 deg) over the ground z = -1.73 + hill,
+    behind a 0.5 m hedge at 15 m (|azimuth| < 6 deg, six 2-deg sectors) whose shadow hides the
+    ground to 21.5 m. ``kind='body'``: flat ground and, beyond the hedge over |azimuth| < 6 deg
+    and 22 m <= r < 27 m, the lowest returns 0.5 m up (a car's side or underside, nothing above
+    it); ``kind='hill'``: no body, and beyond 15 m a ridge rising smoothly to 0.5 m across the
+    range (lateral slope up to 0.079, along-range slope up to 0.075). -> (N, 4) points padded to
+    one size, mask, and the exact ground height function."""
+    az = np.deg2rad(np.arange(-40.0, 40.0, 0.25))
+    rings = np.concatenate([np.arange(3.0, 20.0, 0.4), np.arange(20.0, 46.0, 0.8)])
+    a, r = (x.ravel() for x in np.meshgrid(az, rings))
+
+    def terrain(x, y):
+        if kind != "hill":
+            return np.full(np.shape(x), -1.73)
+        rr, lat = np.hypot(x, y), y  # the ridge runs along +x, centred on y = 0
+        across = np.where(np.abs(lat) < 10.0, 0.5 * (1 + np.cos(np.pi * lat / 10.0)), 0.0)
+        along = np.clip((rr - 15.0) / 10.0, 0.0, 1.0)
+        along = along * along * (3 - 2 * along)  # smoothstep
+        return -1.73 + 0.5 * across * along
+
+    x, y = r * np.cos(a), r * np.sin(a)
+    z = terrain(x, y) + 0.01 * np.random.default_rng(11).normal(size=r.shape)
+    hedge = np.abs(a) < np.deg2rad(6.0)
+    if kind == "body":
+        z[hedge & (r >= 22.0) & (r < 27.0)] += 0.5
+    keep = ~(hedge & (r > 15.0) & (r < 21.5))
+    ah = az[np.abs(az) < np.deg2rad(6.0)]
+    face = [np.column_stack([15.0 * np.cos(ah), 15.0 * np.sin(ah), np.full_like(ah, zz)])
+            for zz in np.arange(-1.68, -1.23, 0.1)]
+    pts = np.concatenate([np.column_stack([x, y, z])[keep], *face]).astype(np.float32)
+    out = np.zeros((40000, 4), np.float32)
+    out[: len(pts), :3] = pts
+    return out, np.arange(len(out)) < len(pts), terrain
+
+
+@pytest.mark.parametrize("kind", ["body", "hill"])
+def test_lateral_rule_rejects_a_raised_body_and_keeps_a_hill(kind):
+    """Beyond an occluded gap, with an along-range gate that passes a body 0.45 m up (0.5 m: as
+    after a gap whose near side ended on an object's foot, which tilts the predicted slope), a
+    4-sector-wide body with nothing above it lifts the ground (the object rules flag only its
+    edge sectors); the lateral rule rejects it from the ground beside it. A ridge rising as high,
+    smoothly, beyond the same gap is kept: the ground follows the exact terrain."""
+    cfg = dataclasses.replace(ground.GroundConfig(), gate_min=0.6, gate_max=0.6)
+    off = dataclasses.replace(cfg, lateral_sectors=0)
+    pts, mask, terrain = _lateral_scene(kind)
+    rr, tt = np.meshgrid(np.arange(22.5, 27.0, 1.0), np.deg2rad(np.linspace(-4.0, 4.0, 5)))
+    q = np.column_stack([(rr * np.cos(tt)).ravel(), (rr * np.sin(tt)).ravel()]).astype(np.float32)
+    truth = terrain(q[:, 0].astype(np.float64), q[:, 1].astype(np.float64))
+    err_on = np.asarray(ground.ground_height(ground.fit_ground(pts, mask, cfg), q)) - truth
+    err_off = np.asarray(ground.ground_height(ground.fit_ground(pts, mask, off), q)) - truth
+    if kind == "body":
+        assert err_off.max() > 0.2, err_off  # without the rule the body lifts the ground
+        assert np.abs(err_on).max() < 0.03, err_on
+    else:
+        # the hill seen by the whole grid, beyond 15 m, not only under the body's place
+        rg, tg = np.meshgrid(np.arange(16.5, 40.0, 1.0), np.deg2rad(np.arange(-35.0, 35.0, 1.0)))
+        g = np.column_stack([(rg * np.cos(tg)).ravel(), (rg * np.sin(tg)).ravel()])
+        g = g[~((np.abs(np.arctan2(g[:, 1], g[:, 0])) < np.deg2rad(6.5)) &
+                (np.hypot(g[:, 0], g[:, 1]) < 22.0))].astype(np.float32)  # not in the shadow
+        tg_true = terrain(g[:, 0].astype(np.float64), g[:, 1].astype(np.float64))
+        on = np.asarray(ground.ground_height(ground.fit_ground(pts, mask, cfg), g)) - tg_true
+        assert np.abs(on).max() < 0.06, np.abs(on).max()
+        assert np.abs(err_on).max() < 0.06, err_on

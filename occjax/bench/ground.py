@@ -6,6 +6,10 @@ Measures, for the polar GP model and the RANSAC plane:
   largest error and the ``--worst`` largest ones (frame, index, type, distance, error);
 * the ground-point F1 of ``ground_mask`` on the SemanticKITTI scan (unlabelled points excluded);
 * the time per scan after compilation (median of ``--repeats`` runs per frame);
+
+Every scan is zero-padded (masked) to a multiple of ``occjax.frame.SCAN_BUCKET`` points, as the
+per-frame path pads it, so each model compiles once per padded size (KITTI: one), and the
+masked rows change nothing in the fit.
 * on synthetic scenes (``occjax.synthetic``), whose ground is known exactly: the error of the
   ground height at the centre of every polar-grid cell (the sector's centre direction at the bin
   centre, i.e. ``PolarGround.heights`` itself) within ``--max-range`` m against the exact terrain
@@ -37,7 +41,8 @@ from occjax.bench.roots import default_kitti_root
 from occjax.config_fields import dataclass_from
 from occjax.data.boxes import box_bottom_z, labels_to_boxes
 from occjax.data.kitti import load_frame, read_velodyne
-from occjax.data.objects import list_frames
+from occjax.data.objects import list_frames, pad_scan
+from occjax.frame import SCAN_BUCKET
 
 # SemanticKITTI classes that are ground.
 GROUND_CLASSES = (40, 44, 48, 49, 60, 72)
@@ -170,6 +175,17 @@ def synthetic_errors(root, fit_fn, config: ground.GroundConfig, max_range: float
     return {"frames": len(fids), "cells": stats(cells), "seen": stats(seen), "objects": stats(objs)}
 
 
+def padded(fit):
+    """``fit(points, mask)`` -> ``fn(points)`` that pads the scan as the per-frame path does
+    (``pad_scan(points, SCAN_BUCKET)``): one compiled program per padded size."""
+
+    def fn(points):
+        scan = pad_scan(points, SCAN_BUCKET)
+        return fit(scan.points, scan.mask)
+
+    return fn
+
+
 def _print_worst(name: str, summary: dict) -> None:
     print(f"{name}: box bottoms MAE {summary['mae']:.4f} m, bias {summary['bias']:+.4f} m, "
           f"max {summary['max_abs']:.3f} m over {summary['objects']} objects; worst:")
@@ -214,8 +230,8 @@ def main(argv: list[str] | None = None) -> int:
     threshold = ground.DEFAULT_MASK_THRESHOLD if args.threshold is None else args.threshold
     key = jax.random.key(args.seed)
     fits = {
-        "gp": lambda p: ground.fit_ground(p, None, config),
-        "plane": lambda p: ground.fit_ground_plane(p, None, key, config),
+        "gp": padded(lambda p, m: ground.fit_ground(p, m, config)),
+        "plane": padded(lambda p, m: ground.fit_ground_plane(p, m, key, config)),
     }
     frames = list_frames(root, "training")
     results: dict = {"root": str(root), "frames": len(frames), "threshold": threshold,
