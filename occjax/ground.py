@@ -604,8 +604,8 @@ def fit_ground(points, mask=None, config: GroundConfig = GroundConfig()) -> Pola
     has = count > 0
     obstacle = obstacle_cells(proto_z, count, n_high, config)
     heights, valid, var = _fit_sectors(proto_r, proto_z, has, centres, config, obstacle)
-    # stored once: XLA:CPU would otherwise recompute the posterior inside each of the fusion's
-    # (2 fuse_sectors + 1) * (fuse_iterations + 1) neighbour terms
+    # stored once (a fusion boundary; the count comes from the data so that the cond stays):
+    # without it the robust fusion's neighbour terms cost ~6 ms more a scan on XLA:CPU
     heights, var = materialize((heights, var), count[0, 0])
     heights, var = fuse_sectors(heights, var, centres, config)
     heights = lower_envelope(heights, proto_z, count, config)
