@@ -13,6 +13,10 @@ since every seed is tested on the same objects). Statistics of a resample:
 * mean_class: the mean over the classes present in the resample of
   ``sum(w * correct * [label = c]) / sum(w * [label = c])`` (the paper's accuracy avg. class).
 
+With ``groups`` (one label per object, e.g. the drive of its frame) the resampled units are the
+groups instead: a drawn group brings all its frames' objects (consecutive scans of one drive
+are not independent either); the records then say ``"unit": "group"`` and how many groups.
+
 Paired differences of two inputs / models tested on the same objects (B minus A) use the same
 resamples for both, so the interval is that of the difference, not of two separate figures.
 The interval is the percentile interval: the 2.5 % and 97.5 % quantiles of the statistic over
@@ -88,7 +92,8 @@ def percentile_interval(values: np.ndarray, level: float = LEVEL) -> list[float 
     return [float(lo), float(hi)]
 
 
-def _prepare(labels, frames, *corrects):
+def _prepare(labels, frames, *corrects, groups=None):
+    """(labels, (N,) index of each object's resampled unit, number of units, record fields)."""
     labels = np.asarray(labels, np.int64)
     for c in corrects:
         if np.shape(c) != labels.shape or labels.ndim != 1:
@@ -96,43 +101,53 @@ def _prepare(labels, frames, *corrects):
     if len(frames) != labels.size:
         raise ValueError(f"{len(frames)} frames for {labels.size} objects")
     index, num_frames = frame_index(frames)
-    return labels, index, num_frames
+    fields = {"frames": num_frames, "unit": "frame"}
+    if groups is not None:
+        if len(groups) != labels.size:
+            raise ValueError(f"{len(groups)} groups for {labels.size} objects")
+        index, num_groups = frame_index(groups)
+        fields = {"frames": num_frames, "groups": num_groups, "unit": "group"}
+        return labels, index, num_groups, fields
+    return labels, index, num_frames, fields
 
 
 def accuracy_ci95(correct, labels, frames, num_classes: int, *,
-                  resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED) -> dict:
+                  resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED,
+                  groups=None) -> dict:
     """Frame-bootstrap 95 % intervals of overall and mean-class accuracy.
 
-    Args: correct (N,) in [0, 1]; labels (N,) int; frames (N,) frame ids (any hashable as str).
+    Args: correct (N,) in [0, 1]; labels (N,) int; frames (N,) frame ids (any hashable as str);
+    groups: (N,) group of each object's frame, resampled instead of the frames (None: frames).
     Returns {"overall": [lo, hi], "mean_class": [lo, hi], "resamples", "seed", "frames",
-    "unit": "frame"}; intervals of Nones for no object.
+    "unit": "frame"} (with groups: also "groups", their number, and "unit": "group");
+    intervals of Nones for no object.
     """
-    labels, index, num_frames = _prepare(labels, frames, correct)
-    out = {"resamples": int(resamples), "seed": int(seed), "frames": num_frames, "unit": "frame"}
-    if num_frames == 0:
+    labels, index, units, fields = _prepare(labels, frames, correct, groups=groups)
+    out = {"resamples": int(resamples), "seed": int(seed), **fields}
+    if units == 0:
         return {**{s: [None, None] for s in STATISTICS}, **out}
     stats = resampled_statistics(correct, labels, index,
-                                 resample_counts(num_frames, resamples, seed), num_classes)
+                                 resample_counts(units, resamples, seed), num_classes)
     return {**{s: percentile_interval(stats[s]) for s in STATISTICS}, **out}
 
 
 def paired_difference_ci95(correct_a, correct_b, labels, frames, num_classes: int, *,
-                           resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED) -> dict:
+                           resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED,
+                           groups=None) -> dict:
     """B minus A on the same objects: the difference of each statistic and its frame-bootstrap
-    95 % interval (the same resamples for both).
+    95 % interval (the same resamples for both; ``groups`` as in :func:`accuracy_ci95`).
 
     Returns {"overall": {"diff", "ci95": [lo, hi], "excludes_zero"}, "mean_class": {...},
-    "resamples", "seed", "frames", "unit"}. ``excludes_zero`` is True where the interval lies
-    entirely above or below 0 (only then does one beat the other).
+    "resamples", "seed", "frames", "unit"} (and "groups"). ``excludes_zero`` is True where the
+    interval lies entirely above or below 0 (only then does one beat the other).
     """
-    labels, index, num_frames = _prepare(labels, frames, correct_a, correct_b)
-    out: dict = {"resamples": int(resamples), "seed": int(seed), "frames": num_frames,
-                 "unit": "frame"}
-    if num_frames == 0:
+    labels, index, units, fields = _prepare(labels, frames, correct_a, correct_b, groups=groups)
+    out: dict = {"resamples": int(resamples), "seed": int(seed), **fields}
+    if units == 0:
         return {**{s: {"diff": None, "ci95": [None, None], "excludes_zero": False}
                    for s in STATISTICS}, **out}
-    counts = resample_counts(num_frames, resamples, seed)
-    ones = np.ones((1, num_frames), np.int64)  # the test set itself
+    counts = resample_counts(units, resamples, seed)
+    ones = np.ones((1, units), np.int64)  # the test set itself
     a = resampled_statistics(correct_a, labels, index, counts, num_classes)
     b = resampled_statistics(correct_b, labels, index, counts, num_classes)
     a0 = resampled_statistics(correct_a, labels, index, ones, num_classes)

@@ -15,7 +15,7 @@ row has).
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -61,16 +61,29 @@ def _load_results(runs: Sequence[Run]) -> dict[str, list[tuple[int, dict]]]:
     return out
 
 
-def aggregate(records: dict[int, dict]) -> dict:
+def frame_groups_of(frames, groups: Mapping[str, str] | None):
+    """The group of each frame id (``groups`` {frame: group}), None without ``groups``;
+    ValueError naming a frame that has none."""
+    if groups is None:
+        return None
+    missing = sorted({str(f) for f in frames} - set(groups))
+    if missing:
+        raise ValueError(f"no group for frame {missing[0]} ({len(missing)} frames without one)")
+    return [groups[str(f)] for f in frames]
+
+
+def aggregate(records: dict[int, dict], groups: Mapping[str, str] | None = None) -> dict:
     """The figures of one group from its metrics records by seed: overall, mean_class,
     per_class {name: {n, acc}}, per_occlusion {level: {n, overall, mean_class}} as seed
     statistics (mean, std, n, values), confusion summed over seeds, objects, and ci95: the
-    frame-bootstrap interval of the seed-mean accuracy on the objects all seeds have."""
+    frame-bootstrap interval of the seed-mean accuracy on the objects all seeds have (with
+    ``groups`` {frame id: group}, a bootstrap resampling those groups instead)."""
     seeds = sorted(records)
     recs = [records[s] for s in seeds]
     first = recs[0]
     _, frames, truth, correct = metrics.seed_mean_correct(recs)
-    ci = bootstrap.accuracy_ci95(correct, truth, frames, len(first["classes"]))
+    ci = bootstrap.accuracy_ci95(correct, truth, frames, len(first["classes"]),
+                                 groups=frame_groups_of(frames, groups))
     return {
         "seeds": seeds,
         "objects": first["objects"],
@@ -90,11 +103,13 @@ def aggregate(records: dict[int, dict]) -> dict:
     }
 
 
-def compare(a: dict[int, dict], b: dict[int, dict]) -> dict:
+def compare(a: dict[int, dict], b: dict[int, dict],
+            groups: Mapping[str, str] | None = None) -> dict:
     """Group B minus group A (metrics records by seed): the seed-paired differences (mean, std)
     of overall and mean_class and per KITTI occlusion level, and ``paired``: the frame-bootstrap
     interval of the difference of the seed-mean accuracies on the objects both have
-    (``bootstrap.paired_difference_ci95``), with ``excludes_zero``."""
+    (``bootstrap.paired_difference_ci95``), with ``excludes_zero`` (with ``groups`` {frame id:
+    group}, a bootstrap resampling those groups instead)."""
     paired = sorted(set(a) & set(b))
     out: dict = {"paired_seeds": paired}
     for key in ("overall", "mean_class"):
@@ -109,7 +124,8 @@ def compare(a: dict[int, dict], b: dict[int, dict]) -> dict:
     _, frames, truth, ca = metrics.seed_mean_correct(ra, keys)
     _, _, _, cb = metrics.seed_mean_correct(rb, keys)
     out["paired"] = bootstrap.paired_difference_ci95(ca, cb, truth, frames,
-                                                     len(ra[0]["classes"]))
+                                                     len(ra[0]["classes"]),
+                                                     groups=frame_groups_of(frames, groups))
     out["paired"]["objects"] = len(keys)
     return out
 
