@@ -254,9 +254,12 @@ def load_regime(name: str, folder, tags: Mapping[str, Path]) -> Regime:
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: no such folder (regime {name})")
-    if fold_folders(folder):
-        return load_cross_validation(name, folder, tags)
-    return load_sweep(name, folder, tags)
+    reg = (load_cross_validation if fold_folders(folder) else load_sweep)(name, folder, tags)
+    if not reg.records:
+        what = ("seed with every fold finished" if reg.folds
+                else "finished run evaluated on every root")
+        raise ValueError(f"{folder}: no {what} (e.g. {reg.missing[0]})")
+    return reg
 
 
 def check_coverage(regimes: Sequence[Regime]) -> dict[Key, int]:

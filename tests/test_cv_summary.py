@@ -253,3 +253,19 @@ def test_command_line_writes_tables_and_names_a_bad_folder(tmp_path, capsys):
     assert f"{tmp_path / 'nowhere'}: no such folder" in capsys.readouterr().err
     assert main(["syn", "--roots", str(roots[0])]) == 2
     assert "expected NAME=FOLDER" in capsys.readouterr().err
+
+
+def test_a_regime_without_a_complete_seed_or_from_other_roots_is_refused(tmp_path):
+    regimes, roots, groups = _world(tmp_path)
+    for f in (regimes["syn"] / "pointnet").glob("*/seed0/eval_kitti_seq-*.json"):
+        f.unlink()
+    with pytest.raises(ValueError, match=r"syn: no finished run evaluated on every root \(e.g. "
+                                         r"pointnet/kitti7_occ seed 0: no current evaluation on "
+                                         r".*kitti_seq \(eval_kitti_seq-"):
+        cv_summary.summarise(regimes, roots, groups)
+    other = tmp_path / "elsewhere" / "kitti_seq"
+    (other / "training").mkdir(parents=True)
+    with pytest.raises(ValueError, match=r"mix/fold0/pointnet/kitti7_occ/seed0/results.json: its "
+                                         r"frames tagged 'kitti_seq' come from .*shared/kitti_seq, "
+                                         r"not from --roots .*elsewhere/kitti_seq"):
+        cv_summary.summarise({"mix": regimes["mix"]}, [roots[0], other], groups)
