@@ -325,7 +325,8 @@ def object_groups(frames: Sequence[str], group_file=None) -> dict[str, str] | No
 def summarise(regimes: Mapping[str, Any], roots: Sequence, group_file=None,
               reference: str | None = None) -> dict:
     """Everything the tables show (JSON-ready): roots, groups, per regime / model / input the
-    aggregates over all roots and per root, the paired differences."""
+    aggregates over all roots and per root and each seed's one metrics record of every real
+    object ("records"), the paired differences."""
     tags = root_tags(roots)
     regs = [load_regime(name, folder, tags) for name, folder in regimes.items()]
     reference = reference or regs[0].name
@@ -365,6 +366,8 @@ def summarise(regimes: Mapping[str, Any], roots: Sequence, group_file=None,
                 "per_root": {t: ss.aggregate({s: subset(r, [t]) for s, r in seeds.items()},
                                              groups)
                              for t in tags if root_info[t]["objects"]},
+                # the one record of each seed (its frame-bootstrap ci95 left out: see "all")
+                "records": {str(s): {**r, "ci95": None} for s, r in sorted(seeds.items())},
             }
         out["regimes"][reg.name] = entry
 

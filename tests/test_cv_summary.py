@@ -245,7 +245,10 @@ def test_command_line_writes_tables_and_names_a_bad_folder(tmp_path, capsys):
                                                        "--group-file", str(groups)]
     assert cv_summary.main([*args, "--out", str(out), "--json", str(js)]) == 0
     assert out.read_text() == capsys.readouterr().out
-    assert json.loads(js.read_text())["regimes"]["mix"]["folds"] == 2
+    mix = json.loads(js.read_text())["regimes"]["mix"]
+    assert mix["folds"] == 2
+    rec = mix["groups"][RAW]["records"]["0"]
+    assert sorted(metrics.record_objects(rec)) == sorted(ALL)
     from occjax import cli
 
     main = cli.entry_point(cv_summary.main)
