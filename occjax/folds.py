@@ -140,8 +140,9 @@ def grouped_folds(frame_ids: Sequence[str], groups: dict[str, str], k: int, seed
 def fold_splits(frame_ids: Sequence[str], groups: dict[str, str], k: int, fold: int,
                 val_fraction: float, seed: int = 0) -> dict[str, tuple[str, ...]]:
     """Fold ``fold``'s train / val / test frames: test the fold's groups, val whole groups of
-    the rest (dealt by :func:`grouped_folds` into round(1 / val_fraction) parts, one part;
-    none when ``val_fraction`` is 0 or one group is left), train the others."""
+    the rest (dealt by :func:`grouped_folds` into round(1 / val_fraction) parts: the part whose
+    frame count is nearest val_fraction of the rest, the first on a tie; none when
+    ``val_fraction`` is 0 or one group is left), train the others."""
     if not 0 <= fold < k:
         raise ValueError(f"data.fold must be in [0, {k}), got {fold}")
     test = set(grouped_folds(frame_ids, groups, k, seed)[fold])
@@ -149,7 +150,12 @@ def fold_splits(frame_ids: Sequence[str], groups: dict[str, str], k: int, fold: 
     val: set[str] = set()
     if val_fraction > 0 and len({groups[f] for f in rest}) > 1:
         parts = max(2, int(round(1.0 / val_fraction)))
-        val = set(grouped_folds(rest, groups, parts, seed + 1)[0])
+        # Nearest the target, not simply the first part: that one holds the largest group, so
+        # a root of two drives (51 + 9 frames) would validate on 85 % of its frames.
+        dealt = grouped_folds(rest, groups, parts, seed + 1)
+        target = val_fraction * len(rest)
+        val = set(min(dealt, key=lambda part: (abs(len(part) - target) if part else np.inf,
+                                               dealt.index(part))))
     train = [f for f in rest if f not in val]
     return {"train": tuple(sorted(train)), "val": tuple(sorted(val)),
             "test": tuple(sorted(test))}

@@ -74,3 +74,15 @@ def test_folds_balance_frames_and_name_bad_input(tmp_path):
     assert folds.read_group_file(path) == {"000000": "drive1", "000001": "drive2"}
     with pytest.raises(ValueError, match="no group for 1 frames"):
         folds.frame_groups(tmp_path, ["000000", "000002"], path)
+
+
+def test_validation_takes_the_part_nearest_its_share():
+    # two drives of 51 and 9 frames: the 9 (15 % of 60) validate, not the 51 (dealt first)
+    frames = [f"{i:06d}" for i in range(60)]
+    groups = {f: "a" if i < 51 else "b" for i, f in enumerate(frames)}
+    sp = folds.fold_splits(frames, groups, 5, 3, 0.15)  # fold 3 is empty: 2 groups, 5 folds
+    assert sp["test"] == () and len(sp["val"]) == 9 and len(sp["train"]) == 51
+    # 16 single frames, 7 parts of 3, 3, 2, ...: 2 frames are nearest 15 % of 16 (2.4)
+    singles = {f: f for f in frames[:16]}
+    sp = folds.fold_splits(frames[:16], singles, 2, 0, 0.15)
+    assert len(sp["test"]) == 8 and len(sp["val"]) == 1  # 8 left: 7 parts, nearest 1.2 is 1
