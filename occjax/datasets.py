@@ -98,7 +98,8 @@ def resolve_data(
 
 
 def make_splits(root: Path, data_config: ml_collections.ConfigDict, *,
-                cross_validate: bool = True) -> dict[str, tuple[str, ...]]:
+                cross_validate: bool = True, allow_empty: bool = False
+                ) -> dict[str, tuple[str, ...]]:
     """Frame-level train / val / test splits of a KITTI root (labelled ``training`` frames).
 
     * ``ImageSets/{train,val,test}.txt`` all present: used as they are.
@@ -113,7 +114,9 @@ def make_splits(root: Path, data_config: ml_collections.ConfigDict, *,
       consecutive scans of one drive never straddle train, val and test (not with
       ``cross_validate`` False: the synthetic scenes keep their own split).
     ``data.max_{train,val,test}_frames`` (0 = all) then keep the first frames of each split.
-    The splits are pairwise disjoint (a ValueError names a frame in two of them).
+    The splits are pairwise disjoint (a ValueError names a frame in two of them). An empty
+    split is a ValueError, except with ``allow_empty`` under cross-validation (a mixed-in root
+    with fewer groups than folds: it then only trains, or only validates, in that fold).
     """
     sets = Path(root) / "ImageSets"
     seed = int(data_config.split_seed)
@@ -142,7 +145,7 @@ def make_splits(root: Path, data_config: ml_collections.ConfigDict, *,
         cap = int(data_config[f"max_{name}_frames"])
         if cap > 0:
             splits[name] = tuple(splits[name][:cap])
-        if not splits[name]:
+        if not splits[name] and not (allow_empty and folds):
             raise ValueError(f"split {name!r} of {root} has no frames"
                              + (f" (fold {data_config.get('fold', 0)} of {folds})" if folds
                                 else ""))
@@ -328,18 +331,26 @@ def _add_mix_sources(datasets, roots, config, *, primary_tag, load_root, inputs,
     extra: dict[str, list] = {name: [] for name in datasets}
     record = []
     for root in roots:
-        splits = make_splits(root, config.data)
+        splits = make_splits(root, config.data, allow_empty=True)
         tag = root.resolve().name
+        objects = {}
         for name in datasets:
-            objs = tag_frames(inputs(load_root(root, splits[name], f"{tag} {name}", (0, 1))), tag)
-            extra[name].append(objs)
+            if splits[name]:  # a fold of a root with few groups can leave a split empty
+                objs = tag_frames(inputs(load_root(root, splits[name], f"{tag} {name}", (0, 1))),
+                                  tag)
+                extra[name].append(objs)
+            objects[name] = len(objs) if splits[name] else 0
         record.append({"root": str(root.resolve()), "tag": tag,
                        "frames": {k: len(v) for k, v in splits.items()},
-                       "objects": {k: len(v[-1]) for k, v in extra.items()}})
+                       "objects": objects})
         log(f"mixed in: {root} ({', '.join(f'{k} {len(v)}' for k, v in splits.items())} frames)")
+    if share > 0 and "train" in extra and not extra["train"]:
+        raise ValueError(f"data.mix_share={share}: the mixed-in roots have no training frames "
+                         f"in this fold (data.fold={config.data.get('fold', 0)})")
     out = {}
     for name, objs in datasets.items():
-        parts = (tag_frames(objs, primary_tag), input_pipeline.concat_objects(extra[name]))
+        parts = (tag_frames(objs, primary_tag),
+                 *((input_pipeline.concat_objects(extra[name]),) if extra[name] else ()))
         out[name] = (input_pipeline.MixedObjects(parts, (1.0 - share, share))
                      if name == "train" and share > 0 else input_pipeline.concat_objects(parts))
     return out, {"roots": record, "share": share}

@@ -74,3 +74,17 @@ def test_frame_caps_and_empty_splits(tmp_path):
     tiny, _ = _root(tmp_path / "tiny", 1)
     with pytest.raises(ValueError, match="has no frames"):
         make_splits(tiny, _cfg())
+
+
+def test_a_mixed_in_root_with_fewer_groups_than_folds_may_have_empty_splits(tmp_path):
+    root, frames = _root(tmp_path, 10)
+    group_file = tmp_path / "groups.txt"
+    group_file.write_text("".join(f"{f} {'a' if i < 8 else 'b'}\n" for i, f in enumerate(frames)))
+    cfg = _cfg(folds=5, fold=3, group_file=str(group_file))
+    with pytest.raises(ValueError, match=r"split 'test' of .* has no frames \(fold 3 of 5\)"):
+        make_splits(root, cfg)
+    splits = make_splits(root, cfg, allow_empty=True)  # fold 3 holds no group: it only trains
+    assert splits["test"] == () and sorted(splits["train"] + splits["val"]) == frames
+    assert len(splits["val"]) == 2  # the 2-frame group, nearest 15 % of 10 frames
+    with pytest.raises(ValueError, match="has no frames"):  # only under cross-validation
+        make_splits(root, _cfg(max_test_frames=0, test_fraction=0.0), allow_empty=True)
