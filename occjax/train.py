@@ -670,15 +670,81 @@ def _train_and_evaluate(config, workdir: Path, datasets, stop_after_epoch, progr
 # ------------------------------------------------------------------------------------------ CLI
 
 
+# An entry written this recently may be one that another process is writing at this moment (JAX
+# writes entries in place): it is left alone, and checked again by the next run.
+_ENTRY_MIN_AGE_S = 10.0
+
+
+def _compile_cache_format():
+    """(the suffix of JAX's entry files, of their access-time files, the function that
+    decompresses an entry) of the installed JAX, or a RuntimeError naming what is missing."""
+    try:
+        from jax._src.compilation_cache import decompress_executable
+        from jax._src.lru_cache import _ATIME_SUFFIX, _CACHE_SUFFIX
+    except ImportError as e:
+        raise RuntimeError(
+            f"jax {jax.__version__}: {e} (occjax checks the entries of the compiled-program "
+            "cache with jax._src.compilation_cache.decompress_executable and the file suffixes "
+            "of jax._src.lru_cache); run with --set data.compile_cache=False"
+        ) from e
+    return _CACHE_SUFFIX, _ATIME_SUFFIX, decompress_executable
+
+
+def remove_damaged_compile_cache_entries(folder: str | Path) -> list[Path]:
+    """Removes the entries of JAX's compiled-program cache in ``folder`` that do not decompress
+    (truncated by a full disk or a kill while JAX wrote them: JAX then warns on every read and
+    never rewrites an entry whose file exists), with one warning naming them; the removed files.
+    Entries written in the last ``_ENTRY_MIN_AGE_S`` seconds are left for the next run."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    suffix, atime_suffix, decompress = _compile_cache_format()
+    removed = []
+    for path in sorted(folder.glob(f"*{suffix}")):
+        try:
+            if time.time() - path.stat().st_mtime < _ENTRY_MIN_AGE_S:
+                continue
+            blob = path.read_bytes()
+        except FileNotFoundError:  # removed meanwhile (another process, JAX's eviction)
+            continue
+        try:
+            intact = len(decompress(blob)) > 4  # a 4-byte compile time, then the program
+        except Exception:  # zlib.error, zstd's ZstdError: what JAX's read would warn about
+            intact = False
+        if intact:
+            continue
+        try:
+            path.unlink()
+        except FileNotFoundError:
+            continue
+        (folder / (path.name[: -len(suffix)] + atime_suffix)).unlink(missing_ok=True)
+        removed.append(path)
+    if removed:
+        print(
+            f"warning: removed {len(removed)} damaged compiled-program cache "
+            f"entr{'y' if len(removed) == 1 else 'ies'} (not decompressing, e.g. cut short by a "
+            f"full disk; compiled again and rewritten on use): {', '.join(map(str, removed))}",
+            file=sys.stderr, flush=True,
+        )
+    return removed
+
+
 def enable_compile_cache(config) -> None:
     """With ``config.data.compile_cache``, JAX keeps compiled programs in
     ``<data.cache_dir>/jax_cache`` between processes (command-line runs only: it is global state).
-    Each new shape of the preprocessing and the train step otherwise compiles again (~1-3 s)."""
+    Each new shape of the preprocessing and the train step otherwise compiles again (~1-3 s).
+
+    Damaged entries are removed first (:func:`remove_damaged_compile_cache_entries`). XLA's
+    per-fusion autotuning cache (GPU only), which JAX turns on by default in a folder inside the
+    cache folder, stays off: JAX passes that folder's path to XLA in the compile options, which
+    are part of every program's cache key, so that a copied or moved cache folder would match no
+    program. Without it a program's key does not depend on where the folder is."""
     if config.data.get("compile_cache", False):
-        jax.config.update(
-            "jax_compilation_cache_dir", str(Path(config.data.cache_dir) / "jax_cache")
-        )
+        folder = Path(config.data.cache_dir) / "jax_cache"
+        remove_damaged_compile_cache_entries(folder)
+        jax.config.update("jax_compilation_cache_dir", str(folder))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        jax.config.update("jax_persistent_cache_enable_xla_caches", None)
 
 
 @cli.entry_point
