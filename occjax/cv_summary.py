@@ -218,7 +218,8 @@ def load_cross_validation(name: str, folder: Path, tags: Mapping[str, Path]) -> 
             found.setdefault((run.label, run.seed), {})[f] = (rec, f"{fold_dir.name}/"
                                                           f"{run.label}/seed{run.seed}")
     if not found:
-        raise ValueError(f"{folder}: no finished run in its fold<k>/ sweeps")
+        reg.missing.append("no finished run in its fold<k>/ sweeps")
+        return reg
     reg.folds = next(iter(ks))
     absent = [f for f in range(reg.folds) if f not in folds]
     if absent:
@@ -254,12 +255,14 @@ def load_regime(name: str, folder, tags: Mapping[str, Path]) -> Regime:
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: no such folder (regime {name})")
-    reg = (load_cross_validation if fold_folders(folder) else load_sweep)(name, folder, tags)
-    if not reg.records:
-        what = ("seed with every fold finished" if reg.folds
-                else "finished run evaluated on every root")
-        raise ValueError(f"{folder}: no {what} (e.g. {reg.missing[0]})")
-    return reg
+    return (load_cross_validation if fold_folders(folder) else load_sweep)(name, folder, tags)
+
+
+def _nothing(reg: Regime) -> str:
+    """Why a regime has no record, in words."""
+    what = ("seed with every fold finished" if reg.kind == "cross-validation"
+            else "finished run evaluated on every root")
+    return f"no {what} yet (e.g. {reg.missing[0]})" if reg.missing else f"no {what}"
 
 
 def check_coverage(regimes: Sequence[Regime]) -> dict[Key, int]:
@@ -334,6 +337,8 @@ def summarise(regimes: Mapping[str, Any], roots: Sequence, group_file=None,
     if reference not in by_name:
         raise ValueError(f"--reference {reference}: not one of the regimes "
                          f"({', '.join(by_name)})")
+    if not any(r.records for r in regs):
+        raise ValueError("; ".join(f"{r.folder}: {_nothing(r)}" for r in regs))
     truth = check_coverage(regs)
     if not truth:
         raise ValueError(f"no real object of {', '.join(map(str, tags.values()))} in the "
@@ -358,7 +363,8 @@ def summarise(regimes: Mapping[str, Any], roots: Sequence, group_file=None,
                  "alone": alone, "reference": reference, "regimes": {}, "pairs": []}
     for reg in regs:
         entry = {"folder": str(reg.folder), "kind": reg.kind, "folds": reg.folds,
-                 "missing": reg.missing, "groups": {}}
+                 "missing": reg.missing, "groups": {},
+                 "empty": None if reg.records else _nothing(reg)}
         for label, seeds in reg.records.items():
             entry["groups"][label] = {
                 **reg.info[label],
@@ -446,6 +452,9 @@ def markdown(summary: dict) -> str:
         how = (f"{r['folds']}-fold cross-validation, the folds' test objects pooled"
                if r["kind"] == "cross-validation"
                else "a sweep, its evaluations on each root joined")
+        if r["empty"]:
+            lines.append(f"* {name} ({r['folder']}): not in the tables, {r['empty']}.")
+            continue
         lines.append(f"* {name} ({r['folder']}): {how}."
                      + (f" Left out: {'; '.join(r['missing'])}." if r["missing"] else ""))
     lines += ["", "Mean ± sample standard deviation over seeds [95 % interval of "

@@ -262,10 +262,16 @@ def test_a_regime_without_a_complete_seed_or_from_other_roots_is_refused(tmp_pat
     regimes, roots, groups = _world(tmp_path)
     for f in (regimes["syn"] / "pointnet").glob("*/seed0/eval_kitti_seq-*.json"):
         f.unlink()
-    with pytest.raises(ValueError, match=r"syn: no finished run evaluated on every root \(e.g. "
-                                         r"pointnet/kitti7_occ seed 0: no current evaluation on "
-                                         r".*kitti_seq \(eval_kitti_seq-"):
-        cv_summary.summarise(regimes, roots, groups)
+    with pytest.raises(ValueError, match=r"syn: no finished run evaluated on every root yet "
+                                         r"\(e.g. pointnet/kitti7_occ seed 0: no current "
+                                         r"evaluation on .*kitti_seq \(eval_kitti_seq-"):
+        cv_summary.summarise({"syn": regimes["syn"]}, roots, groups)
+    # beside a regime with records, it is named and left out of the tables
+    summary = cv_summary.summarise(regimes, roots, groups)
+    assert summary["regimes"]["syn"]["groups"] == {}
+    assert [p["kind"] for p in summary["pairs"]] == ["inputs"]  # mix occ - raw; no syn to pair
+    assert "* syn (" in (md := cv_summary.markdown(summary))
+    assert "not in the tables, no finished run evaluated on every root yet" in md
     other = tmp_path / "elsewhere" / "kitti_seq"
     (other / "training").mkdir(parents=True)
     with pytest.raises(ValueError, match=r"mix/fold0/pointnet/kitti7_occ/seed0/results.json: its "
