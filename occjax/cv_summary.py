@@ -247,6 +247,7 @@ def load_cross_validation(name: str, folder: Path, tags: Mapping[str, Path]) -> 
         reg.records.setdefault(label, {})[seed] = metrics.pool_records(
             [by_fold[f][0] for f in range(reg.folds)])
         reg.origin.setdefault(label, {})[seed] = origin
+    reg.info = {k: v for k, v in reg.info.items() if k in reg.records}
     return reg
 
 

@@ -15,6 +15,7 @@ from occjax.evaluate import EVAL_VERSION
 from occjax.sweep_runs import Run, eval_path, run_fingerprint
 
 CLASSES = ["Car", "Pedestrian"]
+RAW, OCC = "pointnet/kitti7_raw", "pointnet/kitti7_occ"
 KITTI = ["000000", "000001", "000002"]  # each frame its own group
 SEQ = {"000010": "drive_a", "000011": "drive_a", "000012": "drive_b", "000013": "drive_b"}
 FOLDS = {0: {"kitti": ["000000", "000001"], "kitti_seq": ["000010", "000011"]},
@@ -35,6 +36,7 @@ WRONG = {
                         *_keys("kitti_seq", ["000013"])},
     ("mix", "occ", 0): set(),
     ("mix", "raw", 1): set(),
+    ("mix", "box_fill", 0): set(),
     ("ft", "raw", 0): set(),
 }
 
@@ -82,10 +84,11 @@ def _world(tmp_path, drop=None, duplicate=False):
                 "version": EVAL_VERSION, "run_fingerprint": run_fingerprint(run),
                 "data_fingerprint": "x", "summary": ev})
     mix_roots = [{"root": str(roots[t].resolve()), "tag": t} for t in ("kitti", "kitti_seq")]
-    for regime, runs in (("mix", [("raw", 0), ("occ", 0), ("raw", 1)]), ("ft", [("raw", 0)])):
+    for regime, runs in (("mix", [("raw", 0), ("occ", 0), ("raw", 1), ("box_fill", 0)]),
+                         ("ft", [("raw", 0)])):
         for input_mode, seed in runs:
             for fold, frames in FOLDS.items():
-                if (regime, input_mode, seed, fold) == ("mix", "raw", 1, 1):
+                if (regime, seed, fold) == ("mix", 1, 1) or (input_mode, fold) == ("box_fill", 1):
                     continue  # not finished
                 keys = _keys("kitti", frames["kitti"]) + _keys("kitti_seq", frames["kitti_seq"])
                 if duplicate and fold == 1:
@@ -117,7 +120,6 @@ def _pair(summary, kind, a, b, regime_a, regime_b):
     return row
 
 
-RAW, OCC = "pointnet/kitti7_raw", "pointnet/kitti7_occ"
 
 
 def test_folds_pool_and_regimes_pair_object_by_object(tmp_path):
@@ -125,9 +127,10 @@ def test_folds_pool_and_regimes_pair_object_by_object(tmp_path):
     tags = cv_summary.root_tags(roots)
     mix = cv_summary.load_regime("mix", regimes["mix"], tags)
     assert mix.kind == "cross-validation" and mix.folds == 2
-    # seed 1 lacks fold 1: left out, and said so
-    assert sorted(mix.records[RAW]) == [0]
-    assert mix.missing == ["pointnet/kitti7_raw seed 1: fold 1 not finished"]
+    # raw seed 1 and box_fill (its only seed) lack fold 1: left out, and said so
+    assert sorted(mix.records[RAW]) == [0] and sorted(mix.records) == [OCC, RAW]
+    assert mix.missing == ["pointnet/kitti7_box_fill seed 0: fold 1 not finished",
+                           "pointnet/kitti7_raw seed 1: fold 1 not finished"]
     pooled = mix.records[RAW][0]
     assert sorted(metrics.record_objects(pooled)) == sorted(ALL)  # no synthetic object
     assert pooled["overall"] == pytest.approx(10 / 14)
@@ -184,7 +187,8 @@ def test_verdict_only_where_the_paired_interval_excludes_zero(tmp_path):
     assert "resampling the 5 groups (3 of kitti, 2 of kitti_seq)" in md
     assert "| ft − syn | pointnet | raw (ft) | raw (syn) |" in md
     assert "Car (7) | Pedestrian (7) |" in md
-    assert "Left out: pointnet/kitti7_raw seed 1: fold 1 not finished." in md
+    assert ("Left out: pointnet/kitti7_box_fill seed 0: fold 1 not finished; "
+            "pointnet/kitti7_raw seed 1: fold 1 not finished." in md)
 
 
 def test_duplicated_or_missing_object_is_an_error_naming_the_fold(tmp_path):
@@ -274,7 +278,8 @@ def test_a_regime_without_a_complete_seed_or_from_other_roots_is_refused(tmp_pat
     assert "not in the tables, no finished run evaluated on every root yet" in md
     other = tmp_path / "elsewhere" / "kitti_seq"
     (other / "training").mkdir(parents=True)
-    with pytest.raises(ValueError, match=r"mix/fold0/pointnet/kitti7_occ/seed0/results.json: its "
-                                         r"frames tagged 'kitti_seq' come from .*shared/kitti_seq, "
-                                         r"not from --roots .*elsewhere/kitti_seq"):
+    with pytest.raises(ValueError, match=r"mix/fold0/pointnet/kitti7_box_fill/seed0/results"
+                                         r".json: its frames tagged 'kitti_seq' come from "
+                                         r".*shared/kitti_seq, not from --roots "
+                                         r".*elsewhere/kitti_seq"):
         cv_summary.summarise({"mix": regimes["mix"]}, [roots[0], other], groups)
