@@ -84,12 +84,17 @@ END_WITH_PARENT = "OCCJAX_END_WITH_PID"
 def end_with_parent() -> None:
     """When ``$OCCJAX_END_WITH_PID`` names this process's parent, Linux sends this process
     SIGINT (handled as Ctrl-C: the epoch's checkpoint is kept, exit 130) once that parent ends,
-    even by SIGKILL, so a sweep's training runs never outlive it. The variable is removed so
+    even by SIGKILL, so a sweep's training runs never outlive it (a SIGINT ignored since this
+    process started is handled again for that). The variable is removed so
     that this process's own children do not inherit it. Where ``prctl`` is not available (not
     Linux) nothing is armed."""
     pid = os.environ.pop(END_WITH_PARENT, None)
     if not pid or not sys.platform.startswith("linux"):
         return
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        # inherited from a parent started in the background (nohup, `cmd &` in a script, some CI
+        # runners): an ignored parent-death SIGINT would leave this run training on alone
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         import ctypes
 

@@ -39,11 +39,22 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _ignore_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl(PR_SET_PDEATHSIG)")
-def test_a_child_ends_when_its_parent_is_killed():
+@pytest.mark.parametrize("sigint", ["default", "ignored"])
+def test_a_child_ends_when_its_parent_is_killed(sigint):
+    """Also where the parent was started with SIGINT ignored (a background job: nohup, `cmd &`
+    in a script), which the child inherits: the parent-death SIGINT must still end it."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
+    # from the test's own state to a known one: default handling, or ignored as in a
+    # background job (restore_signals leaves an ignored SIGINT ignored in the new process)
+    pre = _ignore_sigint if sigint == "ignored" else (
+        lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     parent = subprocess.Popen([sys.executable, "-c", PARENT], stdout=subprocess.PIPE, text=True,
-                              env=env)
+                              env=env, preexec_fn=pre)
     try:
         child = int(parent.stdout.readline())
         assert _alive(child)
@@ -85,8 +96,12 @@ def test_a_ctrl_c_while_a_tool_imports_is_the_one_interrupt_line():
 
 
 def test_a_plain_import_of_occjax_leaves_ctrl_c_alone():
-    code = ("import signal, occjax\n"
-            "assert signal.getsignal(signal.SIGINT) is signal.default_int_handler\n")
+    # the handler Python started with (default_int_handler, or SIG_IGN where the test runs in
+    # a background job) is the one after the import
+    code = ("import signal\n"
+            "before = signal.getsignal(signal.SIGINT)\n"
+            "import occjax\n"
+            "assert signal.getsignal(signal.SIGINT) is before\n")
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                           timeout=120)
