@@ -268,6 +268,7 @@ RANGES = (
     ("occlusion.max_range", "float", 1e-3, None),
     ("occlusion.min_point_distance", "float", 0.0, None),
     ("occlusion.self_margin", "float", 0.0, 10.0),
+    ("occlusion.ground_clearance", "float", 0.0, 9.99),
     ("occlusion.max_pool_rays", "int", 1, None),
     ("occlusion.max_rays_per_object", "int", 1, None),
     ("occlusion.max_steps_per_ray", "int", 1, None),

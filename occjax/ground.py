@@ -337,6 +337,23 @@ def ground_height(model: PolarGround | PlaneGround, xy) -> jax.Array:
     )
 
 
+def lifted(model, dz: float):
+    """The ground model ``model`` raised by ``dz`` m everywhere (None stays None).
+
+    ``occjax.occlusion`` stops its rays ``OcclusionConfig.ground_clearance`` above the fitted
+    ground by casting them against ``lifted(ground, clearance)``: the closed-form solution of
+    ``occjax.ray_ground`` holds unchanged for a shifted model.
+    """
+    if model is None or dz == 0:
+        return model
+    if isinstance(model, PolarGround):
+        return model._replace(heights=jnp.asarray(model.heights, jnp.float32) + jnp.float32(dz))
+    if isinstance(model, PlaneGround):
+        coef = jnp.asarray(model.coef, jnp.float32)
+        return model._replace(coef=coef.at[2].add(jnp.float32(dz)))
+    raise TypeError(f"lifted: expected PolarGround or PlaneGround, got {type(model).__name__}")
+
+
 def ground_mask(
     model: PolarGround | PlaneGround, points, threshold: float = DEFAULT_MASK_THRESHOLD
 ) -> jax.Array:

@@ -4,7 +4,11 @@ The paper's procedure (Zhang, Fu, Dai): for every point P of a scan, at distance
 the sensor origin O, the space behind P along the ray O->P is unobserved. It is sampled by
 *occluded points* ``Q_k = P * (L + k * s) / L`` for ``k = 1, 2, ...`` (``s`` = ``config.step``),
 until the first step that falls below the ground (``Q_k.z < ground_height(ground, Q_k.xy)``) or
-beyond ``config.max_range``; that step and all later ones are dropped. An object (one box) gets
+beyond ``config.max_range``; that step and all later ones are dropped. With
+``config.ground_clearance = c > 0`` a ray stops at its first step below ``ground height + c``
+instead (the paper: ``c = 0``): the fitted ground is a few cm off under real scans, and a road
+return just above it would otherwise send occluded points along the road into the bottom of the
+next box. An object (one box) gets
 
 * its measured points: the scan points inside the box (``o = 0``, source 0);
 * with ``o = 1``, the occluded points inside the box, from two sources: *obstacle* rays (source 1,
@@ -76,6 +80,7 @@ import jax
 import jax.numpy as jnp
 
 from occjax import ray_box, ray_ground
+from occjax.ground import lifted
 from occjax.xla_cpu import cumsum, first_true, materialize
 
 SOURCE_MEASURED, SOURCE_OBSTACLE, SOURCE_SELF = 0, 1, 2
@@ -100,6 +105,8 @@ class OcclusionConfig:
         (with no below-ground step in it); they get all pieces.
       self_margin: a ray whose point lies within this distance (m) of the box, on every side,
         self-occludes (source 2) rather than counting as an obstacle (source 1).
+      ground_clearance: rays stop at the first step below the fitted ground raised by this
+        much, m (0: the paper's stop at the ground itself).
 
     The default capacities were sized on the 20 real KITTI training frames of the test data, with
     headroom: largest scan pool 13.6k rays (frame 19), largest object a truck at 6.6 m with 7.7k
@@ -119,6 +126,7 @@ class OcclusionConfig:
     ground_window: int = 8
     max_long_rays: int = 2048
     self_margin: float = 0.2
+    ground_clearance: float = 0.0
 
     def __post_init__(self):
         if not self.step > 0:
@@ -127,6 +135,10 @@ class OcclusionConfig:
             raise ValueError(f"OcclusionConfig.max_range must be > 0 m, got {self.max_range}")
         if not self.self_margin >= 0:
             raise ValueError(f"OcclusionConfig.self_margin must be >= 0 m, got {self.self_margin}")
+        if not 0 <= self.ground_clearance < 10:
+            raise ValueError(
+                f"OcclusionConfig.ground_clearance must be in [0, 10) m, got {self.ground_clearance}"
+            )
         for name in (
             "max_pool_rays",
             "max_rays_per_object",
@@ -179,6 +191,7 @@ def ray_stops(ground, xyz, config: OcclusionConfig = OcclusionConfig()):
     xyz = jnp.asarray(xyz, jnp.float32)
     x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     dist = jnp.maximum(jnp.sqrt(x * x + y * y + z * z), config.min_point_distance)
+    ground = lifted(ground, config.ground_clearance)
     k = ray_ground.first_below_full(ground, x, y, z, dist, config.step)
     return ray_ground.last_valid_step(k, dist, config).astype(jnp.int32)
 
@@ -314,6 +327,7 @@ def _ray_pool(
     empty = (jnp.zeros(shape, bool), jnp.zeros(shape, bool), jnp.ones(shape, jnp.float32),
              jnp.full(shape, -1.0, jnp.float32))
     inside_p, near_p, first, last = _for_boxes(box_ok, add_box, empty)
+    ground = lifted(ground, config.ground_clearance)
     stop, unresolved = ray_ground.pool_stops(ground, px, py, pz, pdist, first, last, ok, config)
     last = materialize(jnp.where(unresolved, -1.0, jnp.minimum(last, stop)), n_pool)
     n_lost = n_lost + jnp.sum(unresolved, axis=1).astype(jnp.int32)

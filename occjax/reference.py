@@ -1,7 +1,8 @@
 """The paper's occlusion procedure written literally in NumPy: the slow reference.
 
 Every point P of a scan marches along the ray O->P, ``Q_k = P (L + k s) / L`` for k = 1, 2, ...,
-until a step falls below the ground (``Q_k.z < ground height``) or beyond ``max_range``; the steps
+until a step falls below the ground (``Q_k.z < ground height + ground_clearance``) or beyond
+``max_range``; the steps
 inside a box are that box's occluded points, self-occluded where P lies in the box grown by
 ``self_margin`` (obstacle-occluded otherwise). The ground height is computed here in float64
 from the documented model (``occjax.ground``'s docstring), independently of the JAX code.
@@ -52,7 +53,7 @@ def march(
     Args:
       points: (N, >=3) scan, velodyne frame, m. boxes: (M, 7) (x, y, z, l, w, h, yaw).
       ground: PolarGround, PlaneGround or None. config: step, max_range, min_point_distance,
-        self_margin (default OcclusionConfig()).
+        self_margin, ground_clearance (default OcclusionConfig()).
     Returns:
       (measured (M,) int64 points in each box, per box an (n, 6) array of its occluded points:
       ray point index, step k, x, y, z, self flag (1: self-occluded, 0: obstacle)).
@@ -69,7 +70,8 @@ def march(
     while len(alive):
         t = dist[alive] + k * config.step
         q = p[alive] * (t / dist[alive])[:, None]
-        keep = (q[:, 2] >= ground_height(ground, q[:, :2])) & (t <= config.max_range)
+        floor = ground_height(ground, q[:, :2]) + config.ground_clearance
+        keep = (q[:, 2] >= floor) & (t <= config.max_range)
         alive, q = alive[keep], q[keep]
         hit = points_in_boxes(q, boxes)
         for m in range(len(boxes)):

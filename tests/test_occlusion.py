@@ -471,6 +471,39 @@ def test_ground_cuts_rays():
     assert float(ground_height(ground, jnp.zeros((1, 2)))[0]) == pytest.approx(-1.7)
 
 
+def test_ground_clearance_stops_rays_above_the_ground():
+    """A ray stops at its first step below ground + clearance (hand-computed on a plane)."""
+    ground = PlaneGround(coef=jnp.array([0.0, 0.0, -1.7], jnp.float32), num_inliers=jnp.int32(0))
+    p = np.array([[10.0, 0.0, -1.6]], np.float32)  # |P| = 10.1272: steps at t = 10.427, 10.727
+    # z(t) = -1.6 t / 10.1272: -1.6474 (k=1), -1.6948 (k=2), -1.7422 (k=3, below -1.7)
+    for clearance, last in ((0.0, 2), (0.05, 1), (0.1, 0)):
+        cfg = dataclasses.replace(CFG, ground_clearance=clearance)
+        assert int(ray_stops(ground, p, cfg)[0]) == last, clearance
+    with pytest.raises(ValueError, match="ground_clearance"):
+        OcclusionConfig(ground_clearance=-0.1)
+
+
+def test_ground_clearance_against_the_reference(real):
+    """On a real frame: the per-box counts with a clearance match the literal reference with the
+    same clearance, keep every measured point, and are a subset of the points without it."""
+    frame, boxes, ground, res, _, found0 = real["000010"]
+    cfg = dataclasses.replace(CFG, ground_clearance=0.15)
+    out = fixed_scan(frame, boxes, ground, cfg)
+    meas, found = reference.march(frame.points, boxes, ground, cfg)
+    np.testing.assert_array_equal(out.n_measured, meas)
+    np.testing.assert_array_equal(out.n_measured, res.n_measured[: len(boxes)])
+    fewer = 0
+    for m in range(len(boxes)):
+        assert close(out.n_obstacle[m], (found[m][:, 5] == 0).sum()), m
+        assert close(out.n_self[m], (found[m][:, 5] == 1).sum()), m
+        # a subset of the points of the ray steps without the clearance (same ray, same k)
+        with_c = {(int(i), int(k)) for i, k in found[m][:, :2]}
+        without = {(int(i), int(k)) for i, k in found0[m][:, :2]}
+        assert with_c <= without, m
+        fewer += len(without) - len(with_c)
+    assert fewer > 100  # the clearance matters on this frame
+
+
 # ----------------------------------------------------------------------------- sampling
 
 

@@ -1,14 +1,16 @@
 """How closely the synthetic scenes match real KITTI, per class.
 
 ``python -m occjax.bench realism [--kitti ROOT ...] [--synthetic DIR | --frames N] [--seed S]
-[--json] [--plot DIR] [--no-occlusion]``
+[--config NAME] [--set KEY=VALUE ...] [--json] [--plot DIR] [--no-occlusion]``
 
 Real objects come from every ``--kitti`` root (default: the default KITTI root and, where it is
 there, ``kitti_seq`` beside it: ``../shared/kitti`` and ``../shared/kitti_seq``). Besides the
 descriptors below, the occlusion statistics of :mod:`occjax.bench.occlusion_realism` (measured,
 obstacle- and self-occluded points per class and distance band, and where in the box the
 occluded points lie, through the training pipeline's ``occjax.frame.occlude_frame``) are
-compared, with stated tolerances; ``--no-occlusion`` leaves them out.
+compared, with stated tolerances, under the ground and occlusion settings of ``--config``
+(default ``kitti7_occ``) with its ``--set`` overrides (e.g. ``--set
+occlusion.ground_clearance=0.15``); ``--no-occlusion`` leaves them out.
 
 Every labelled object (Person_sitting and DontCare left out) of both datasets is described by
 
@@ -40,6 +42,7 @@ generated into a temporary directory first (``--frames``, default 160, ``--seed`
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import tempfile
@@ -606,7 +609,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--plot", default=None, metavar="DIR", help="write one PNG per measure")
     parser.add_argument("--no-occlusion", action="store_true",
                         help="leave out the occlusion statistics (the slow part: ~0.2 s a frame)")
+    parser.add_argument("--config", default="kitti7_occ", metavar="NAME[:ARG]",
+                        help="the preset whose ground and occlusion settings the occlusion "
+                        "statistics use (default kitti7_occ)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        dest="overrides", help="override a value of that preset (repeatable)")
     args = parser.parse_args(argv)
+    from occjax.config import load_config, validate_config
+    from occjax.settings import frame_settings
+
+    config = load_config(args.config, args.overrides)  # ConfigError names the key, before work
+    validate_config(config)
+    settings = frame_settings(config)
 
     roots = [Path(k) for k in args.kitti] if args.kitti else default_real_roots()
     for kitti in roots or [None]:
@@ -637,10 +651,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         from occjax.bench import occlusion_realism as occ
 
         start = time.perf_counter()
-        syn_occ = occ.object_occlusion(syn_root)
+        syn_occ = occ.object_occlusion(syn_root, settings=settings)
         real_occ = [r._replace(frame_id=f"{root}:{r.frame_id}") for root in roots
-                    for r in occ.object_occlusion(root)]
+                    for r in occ.object_occlusion(root, settings=settings)]
         rep["occlusion"] = occ.compare_occlusion(syn_occ, real_occ)
+        rep["occlusion"]["settings"] = {"config": args.config, "overrides": list(args.overrides),
+                                        "occlusion": dataclasses.asdict(settings.occlusion)}
         rep["occlusion_seconds"] = time.perf_counter() - start
     if args.plot:
         rep["plots"] = [str(p) for p in plot_report(syn, real, rep, args.plot)]
