@@ -84,3 +84,28 @@ def test_dataset_constants_have_one_home():
     for c, h, w, l in classes.KITTI_SIZE_STATS:
         assert classes.KITTI_SIZE_MEANS[c] == (l[0], w[0], h[0])
         assert np.allclose(classes.KITTI_SIZE_MEANS[c], classes.FRUSTUM_SIZE_MEANS[c], atol=0.1)
+
+
+def test_obstacle_height_above_ground_respects_the_clearance(kitti_root):
+    """On a real frame: obstacle-occluded points never lie below the fitted ground raised by the
+    clearance (so the per-object medians do not either), the clearance removes the road-level
+    ones, and an object with no obstacle-occluded point has NaN."""
+    import dataclasses
+
+    base = occ.default_settings()
+    rows = {}
+    for clearance in (0.0, 0.15):
+        settings = dataclasses.replace(
+            base, occlusion=dataclasses.replace(base.occlusion, ground_clearance=clearance))
+        rows[clearance] = occ.object_occlusion(kitti_root, ["000010"], settings=settings)
+    assert len(rows[0.0]) == len(rows[0.15]) >= 5
+    for clearance, objs in rows.items():
+        heights = np.array([r.obstacle_above_ground for r in objs])
+        has = np.array([r.n_obstacle > 0 for r in objs])
+        assert has.sum() >= 2, clearance
+        assert np.all(np.isnan(heights[~has])) and np.all(np.isfinite(heights[has]))
+        assert np.all(heights[has] >= clearance - 1e-3), (clearance, heights)
+    for a, b in zip(rows[0.0], rows[0.15], strict=True):
+        assert a.n_measured == b.n_measured and b.n_obstacle <= a.n_obstacle
+        assert b.n_self <= a.n_self
+    assert sum(a.n_obstacle - b.n_obstacle for a, b in zip(rows[0.0], rows[0.15])) > 0

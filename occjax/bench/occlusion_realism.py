@@ -11,7 +11,10 @@ described by
 * where its occluded points lie in the box, as medians over the object's points of each source:
   the depth along the ray behind the ray's entry into the box as a share of the ray's chord
   through the box (``*_depth``: 0 at the entry face, 1 at the exit face) and the height above the
-  box bottom as a share of the box height (``*_height``); also the measured points' height.
+  box bottom as a share of the box height (``*_height``); also the measured points' height;
+* the median height of its obstacle-occluded points above the fitted ground under them, m
+  (``obstacle_above_ground``): near 0 where the occluding rays are road returns that run on
+  just above the ground estimate into the box (``OcclusionConfig.ground_clearance`` stops them).
 
 Real against synthetic, per class and distance band (:data:`BANDS`, and all distances): each
 quantity's median over the objects, the two-sample Kolmogorov-Smirnov statistic ``ks`` (largest
@@ -29,6 +32,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
+import jax
 import numpy as np
 
 from occjax.data.classes import CLASSES_7
@@ -54,6 +58,7 @@ QUANTITIES = {
     "obstacle_depth": ("obstacle-occluded points: depth behind the box entry / chord", 0.10),
     "obstacle_height": ("obstacle-occluded points: height above the box bottom / box height", 0.10),
     "measured_height": ("measured points: height above the box bottom / box height", 0.10),
+    "obstacle_above_ground": ("obstacle-occluded points: height above the fitted ground, m", 0.10),
 }
 
 
@@ -71,6 +76,7 @@ class ObjectOcclusion(NamedTuple):
     obstacle_depth: float
     obstacle_height: float
     measured_height: float
+    obstacle_above_ground: float = float("nan")
 
     @property
     def n_total(self) -> int:
@@ -142,6 +148,7 @@ def object_occlusion(root: str | Path, frame_ids: Sequence[str] | None = None,
     from occjax.data import frame_objects, list_frames, load_frame
     from occjax.frame import frame_key, occlude_frame
     from occjax.occlusion import SOURCE_OBSTACLE, SOURCE_SELF
+    from occjax.reference import ground_height
 
     settings = settings if settings is not None else default_settings()
     ids = list(frame_ids) if frame_ids is not None else list(list_frames(root))
@@ -154,6 +161,7 @@ def object_occlusion(root: str | Path, frame_ids: Sequence[str] | None = None,
         boxes = np.array([r.box for r in records], np.float32).reshape(-1, 7)
         occ = occlude_frame(frame.points, boxes, settings, frame_key(settings.seed, fid))
         objects = occ.objects
+        ground = jax.device_get(occ.ground)
         for i, rec in enumerate(records):
             if rec.type not in CLASSES_7:
                 continue
@@ -172,10 +180,14 @@ def object_occlusion(root: str | Path, frame_ids: Sequence[str] | None = None,
             sel = mask & (source == 0)
             measured_h = (float(np.median(ray_box_position(pts[sel], box)[1]))
                           if sel.any() else float("nan"))
+            sel = mask & (source == SOURCE_OBSTACLE)
+            above = pts[sel].astype(np.float64)
+            above_ground = (float(np.median(above[:, 2] - ground_height(ground, above[:, :2])))
+                            if sel.any() else float("nan"))
             out.append(ObjectOcclusion(
                 rec.type, fid, float(np.hypot(box[0], box[1])),
                 int(objects.n_measured[i]), int(objects.n_obstacle[i]), int(objects.n_self[i]),
-                *medians, measured_h))
+                *medians, measured_h, above_ground))
     return out
 
 
