@@ -137,7 +137,8 @@ class OcclusionConfig:
             raise ValueError(f"OcclusionConfig.self_margin must be >= 0 m, got {self.self_margin}")
         if not 0 <= self.ground_clearance < 10:
             raise ValueError(
-                f"OcclusionConfig.ground_clearance must be in [0, 10) m, got {self.ground_clearance}"
+                "OcclusionConfig.ground_clearance must be in [0, 10) m, "
+                f"got {self.ground_clearance}"
             )
         for name in (
             "max_pool_rays",

@@ -108,4 +108,5 @@ def test_obstacle_height_above_ground_respects_the_clearance(kitti_root):
     for a, b in zip(rows[0.0], rows[0.15], strict=True):
         assert a.n_measured == b.n_measured and b.n_obstacle <= a.n_obstacle
         assert b.n_self <= a.n_self
-    assert sum(a.n_obstacle - b.n_obstacle for a, b in zip(rows[0.0], rows[0.15])) > 0
+    removed = [a.n_obstacle - b.n_obstacle for a, b in zip(rows[0.0], rows[0.15], strict=True)]
+    assert sum(removed) > 0
