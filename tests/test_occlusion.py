@@ -484,14 +484,18 @@ def test_ground_clearance_stops_rays_above_the_ground():
 
 
 def test_ground_clearance_against_the_reference(real):
-    """On a real frame: the per-box counts with a clearance match the literal reference with the
-    same clearance, keep every measured point, and are a subset of the points without it."""
+    """On a real frame, through training's per-frame path: the per-box counts with a clearance
+    match the literal reference with the same clearance, keep every measured point, and are a
+    subset of the points without it."""
     frame, boxes, ground, res, _, found0 = real["000010"]
     cfg = dataclasses.replace(CFG, ground_clearance=0.15)
-    out = fixed_scan(frame, boxes, ground, cfg)
+    settings = dataclasses.replace(SETTINGS, occlusion=cfg)
+    occ = occlude_frame(frame.points, boxes, settings, frame_key(0, "000010"), ground=ground)
+    out = jax.device_get(occ.objects)
     meas, found = reference.march(frame.points, boxes, ground, cfg)
-    np.testing.assert_array_equal(out.n_measured, meas)
-    np.testing.assert_array_equal(out.n_measured, res.n_measured[: len(boxes)])
+    np.testing.assert_array_equal(out.n_measured[: len(boxes)], meas)
+    np.testing.assert_array_equal(out.n_measured, res.n_measured)
+    assert int(np.sum(out.n_overflow)) == 0
     fewer = 0
     for m in range(len(boxes)):
         assert close(out.n_obstacle[m], (found[m][:, 5] == 0).sum()), m

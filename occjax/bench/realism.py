@@ -41,7 +41,6 @@ generated into a temporary directory first (``--frames``, default 160, ``--seed`
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -596,9 +595,14 @@ def default_real_roots() -> list[Path]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m occjax.bench realism", description=__doc__.split("\n")[0]
-    )
+    from occjax.config import argument_parser, parse_args
+    from occjax.settings import frame_settings
+
+    # --config / --set as every entry point has them: the preset whose ground and occlusion
+    # settings the occlusion statistics use (default kitti7_occ, what `make exp` trains on)
+    parser = argument_parser("python -m occjax.bench realism", __doc__.split("\n")[0],
+                             config_required=False)
+    parser.set_defaults(config="kitti7_occ")
     parser.add_argument("--kitti", action="append", default=None, metavar="ROOT",
                         help="real KITTI root, repeatable (default: see docs)")
     src = parser.add_mutually_exclusive_group()
@@ -609,17 +613,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--plot", default=None, metavar="DIR", help="write one PNG per measure")
     parser.add_argument("--no-occlusion", action="store_true",
                         help="leave out the occlusion statistics (the slow part: ~0.2 s a frame)")
-    parser.add_argument("--config", default="kitti7_occ", metavar="NAME[:ARG]",
-                        help="the preset whose ground and occlusion settings the occlusion "
-                        "statistics use (default kitti7_occ)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        dest="overrides", help="override a value of that preset (repeatable)")
-    args = parser.parse_args(argv)
-    from occjax.config import load_config, validate_config
-    from occjax.settings import frame_settings
-
-    config = load_config(args.config, args.overrides)  # ConfigError names the key, before work
-    validate_config(config)
+    args, config = parse_args(parser, argv)  # ConfigError names the key, before any work
     settings = frame_settings(config)
 
     roots = [Path(k) for k in args.kitti] if args.kitti else default_real_roots()
