@@ -277,8 +277,8 @@ def _candidates(scan_xyz, scan_mask, boxes, box_mask, config: OcclusionConfig) -
     x, y, z, r, _, valid, box_ok = _scan_arrays(scan_xyz, scan_mask, boxes, box_mask, config)
     cols = ray_box.box_constants(jnp.asarray(boxes, jnp.float32).reshape(-1, 7))
 
-    def add_box(i, hit):
-        return hit | ray_box.coarse(_box_row(cols, i), x, y, z, r)
+    def add_box(i, hit):  # the test stored on its own first (see _ray_pool's add_box)
+        return hit | materialize(ray_box.coarse(_box_row(cols, i), x, y, z, r), i)
 
     hit = _for_boxes(box_ok, add_box, jnp.zeros(x.shape, bool)) & valid
     rank = cumsum(hit.astype(jnp.int32))
@@ -321,7 +321,9 @@ def _ray_pool(
         near_i = (ray_box.inside(bx, px, py, pz, config.self_margin) & pool_ok) | inside_i
         first_i, last_i = ray_box.step_range(bx, px, py, pz, step_over_dist)
         last_i = jnp.where(pool_ok, last_i, -1.0)
-        row = (inside_i, near_i, first_i, last_i)
+        # computed on their own, then written: inside the in-place row update XLA:CPU would
+        # compute them one element at a time (the pool's program: ~1.25x slower)
+        row = materialize((inside_i, near_i, first_i, last_i), i)
         return tuple(a.at[i].set(v) for a, v in zip(rows, row, strict=True))
 
     shape = (boxes.shape[0], pool_size)

@@ -2,7 +2,7 @@
 baseline and the literal NumPy reference.
 
 ``python -m occjax.bench occlusion [--kitti ROOT] [--json] [--frames N] [--reference-frames R]
-[--repeats K] [--no-baseline]``
+[--repeats K] [--no-baseline] [--ground-variants]``
 
 For each of the first N frames of ROOT (default: ``$KITTI_ROOT``, ``data/kitti`` or
 ``../shared/kitti`` beside the repository, as every bench (``occjax.bench.roots``); else a
@@ -16,6 +16,15 @@ synthetic dataset from ``occjax.synthetic.generate_dataset``):
   per-frame path of commit f3bb188, its own ground and occlusion) is timed the same way in the
   same run, each repeat right after occlude_frame's (``baseline_ms_per_frame``,
   ``speedup_vs_baseline`` = baseline / occlude_frame, both means over the same frames);
+* the two paths split alike (``stage_ms_grouped`` for occlude_frame,
+  ``baseline_stage_ms_per_frame`` for the baseline): the ground fit of the padded scan (for
+  occlude_frame both passes of the stage split; for the baseline its ``fit_ground`` timed alone)
+  and the rest of the frame (occlusion, padding and transfers: the frame's mean time less the
+  ground); ``stage_ratio_vs_baseline`` = baseline / occlude_frame for each;
+* with ``--ground-variants``, the ground fit of the same frames with each of its rules turned
+  off in turn (``ground_variants_ms_per_frame``: no second pass, no lateral rule, no robust
+  fusion, and all three off, the f3bb188 ground's rules; the envelope stays), so that the cost
+  of each rule is measured rather than guessed;
 * the split of a frame's time (``stage_ms_per_frame``, mean over frames and repeats) comes from
   separate runs that wait for each stage (``occjax.frame.StageTimer``): padding and transfer to
   the device, the ground's first pass (the fit without ``second_pass``, timed on its own) and
@@ -45,6 +54,7 @@ from occjax.bench.roots import default_kitti_root
 from occjax.data.kitti import load_frame
 from occjax.data.objects import frame_objects, list_frames
 from occjax.frame import FrameSettings, StageTimer, frame_key, occlude_frame, process_frame
+from occjax.ground import GroundConfig
 from occjax.reference import reference_counts
 
 TIMED = f"{occlude_frame.__module__}.{occlude_frame.__qualname__}"
@@ -98,6 +108,56 @@ def _baseline_frame(points, boxes):
     return time.perf_counter() - t0
 
 
+def _baseline_ground(points) -> float:
+    """Seconds of the frozen f3bb188 ground fit alone on one (padded) frame."""
+    from occjax.bench.baseline_f3bb188 import GroundConfig, fit_ground, pad_scan
+
+    scan = jax.block_until_ready(pad_scan(points))
+    t0 = time.perf_counter()
+    jax.block_until_ready(fit_ground(scan.points, scan.mask, GroundConfig()))
+    return time.perf_counter() - t0
+
+
+def ground_variants(config: GroundConfig) -> dict[str, GroundConfig]:
+    """``config`` and, by name, ``config`` with one rule of the polar ground turned off (the
+    second pass, the lateral rule, the robust fusion), then all three (the rules of the f3bb188
+    ground, which had none of them)."""
+    off = {"no_second_pass": {"second_pass": False}, "no_lateral_rule": {"lateral_sectors": 0},
+           "no_robust_fusion": {"fuse_above_scale": 0.0}}
+    out = {"default": config}
+    out.update({name: dataclasses.replace(config, **fields) for name, fields in off.items()})
+    everything = {k: v for fields in off.values() for k, v in fields.items()}
+    out["all_three_off"] = dataclasses.replace(config, **everything)
+    return out
+
+
+def ground_variant_ms(loaded, settings: FrameSettings, repeats: int) -> dict[str, float]:
+    """Mean over frames of the median ms of the ground fit (padding included, as
+    ``occlude_frame`` runs it) of each of :func:`ground_variants`, the variants alternated."""
+    from occjax.data.objects import pad_scan
+    from occjax.frame import SCAN_BUCKET, _ground
+
+    variants = ground_variants(settings.ground)
+    times = {name: [[] for _ in loaded] for name in variants}
+
+    def fit(points, key, config):
+        t0 = time.perf_counter()
+        scan = pad_scan(points, SCAN_BUCKET)
+        jax.block_until_ready(_ground(scan.points, scan.mask, key, ground_config=config,
+                                      ground_method="gp"))
+        return time.perf_counter() - t0
+
+    keys = [frame_key(settings.seed, frame_id) for frame_id, _, _ in loaded]
+    for config in variants.values():  # compile each first
+        fit(loaded[0][1].points, keys[0], config)
+    for _ in range(repeats):
+        for i, (_, frame, _) in enumerate(loaded):
+            for name, config in variants.items():
+                times[name][i].append(fit(frame.points, keys[i], config))
+    return {name: float(np.mean([1000 * np.median(t) for t in per])) for name, per in
+            times.items()}
+
+
 def _first_pass_ground(frame_id: str, points, settings: FrameSettings) -> float:
     """Seconds of the ground fit of one frame without its second pass."""
     from occjax.data.objects import pad_scan
@@ -145,6 +205,8 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--no-baseline", action="store_true",
                         help="skip the frozen f3bb188 baseline (it compiles ~1 min)")
+    parser.add_argument("--ground-variants", action="store_true",
+                        help="also time the ground with each of its rules turned off")
     args = parser.parse_args(argv)
     root = args.kitti if args.kitti is not None else default_root()
     settings = FrameSettings()
@@ -189,6 +251,19 @@ def main(argv=None) -> int:
             base_ms.append(float(1000 * np.median(base_times)))
         results.append((occ.ground, jax.device_get(occ.objects)))
     split = stage_split(loaded, settings, args.repeats)
+    stages = split["stage_ms_per_frame"]
+    ground_ms = stages["ground_first_pass"] + stages["ground_second_pass"]
+    grouped = {"ground": ground_ms, "rest": float(np.mean(ms)) - ground_ms}
+    base_split, ratios = {}, {}
+    if baseline:
+        base_ground = []
+        for _ in range(args.repeats):
+            base_ground.append([1000 * _baseline_ground(points) for _, points, _ in frames])
+        ground_ms = float(np.mean(np.median(np.array(base_ground), axis=0)))
+        base_split = {"ground": ground_ms, "rest": float(np.mean(base_ms)) - ground_ms}
+        ratios = {k: base_split[k] / grouped[k] for k in grouped}
+    variants = (ground_variant_ms(loaded, settings, args.repeats) if args.ground_variants
+                else {})
 
     ref_ms, ref_objects, diffs = [], 0, []
     n_ref = len(frames) if args.reference_frames is None else args.reference_frames
@@ -225,6 +300,10 @@ def main(argv=None) -> int:
         "baseline_ms_per_frame_max": float(np.max(base_ms)) if baseline else float("nan"),
         "speedup_vs_baseline": (float(np.mean(base_ms) / np.mean(ms)) if baseline
                                 else float("nan")),
+        "baseline_stage_ms_per_frame": base_split,
+        "stage_ms_grouped": grouped,
+        "stage_ratio_vs_baseline": ratios,
+        "ground_variants_ms_per_frame": variants,
         "baseline_compile_s": baseline_compile_s if baseline else float("nan"),
         "baseline_programs": baseline_programs if baseline else 0,
         "reference_frames": n_ref,
