@@ -57,6 +57,13 @@ def _entries(cache_dir: Path) -> list[Path]:
     return sorted((cache_dir / "jax_cache").glob("*-cache"))
 
 
+def _program(entry: Path) -> bytes:
+    """The serialized program of a cache entry: decompressed, less its 4-byte compile time."""
+    from jax._src.compilation_cache import decompress_executable
+
+    return decompress_executable(entry.read_bytes())[4:]
+
+
 def _fill(folder: Path) -> Path:
     """``folder`` after one run: the program compiled, written, then read back; its entry."""
     counts, err = _run(folder)
@@ -82,7 +89,9 @@ def test_a_truncated_compile_cache_entry_is_replaced_and_then_read_cleanly(tmp_p
         f"short by a full disk; compiled again and rewritten on use): {entry}"
     ], err  # and none of JAX's "Error reading persistent compilation cache entry" warnings
     assert counts == "hits 1 writes 1", err
-    assert _entries(tmp_path) == [entry] and entry.stat().st_size == size
+    # rewritten whole: it decompresses again (its bytes may differ from the first entry's: it
+    # holds the compile time, and XLA's serialized program is not byte-for-byte reproducible)
+    assert _entries(tmp_path) == [entry] and len(_program(entry)) > size // 2
 
 
 def test_a_copied_cache_folder_serves_the_same_programs(tmp_path):

@@ -132,28 +132,29 @@ def ground_variants(config: GroundConfig) -> dict[str, GroundConfig]:
 
 
 def ground_variant_ms(loaded, settings: FrameSettings, repeats: int) -> dict[str, float]:
-    """Mean over frames of the median ms of the ground fit (padding included, as
-    ``occlude_frame`` runs it) of each of :func:`ground_variants`, the variants alternated."""
+    """Mean over frames of the median ms of the ground fit of the padded scan (as the stage
+    split and the baseline's ground are timed) of each of :func:`ground_variants`, the variants
+    alternated."""
     from occjax.data.objects import pad_scan
     from occjax.frame import SCAN_BUCKET, _ground
 
     variants = ground_variants(settings.ground)
     times = {name: [[] for _ in loaded] for name in variants}
+    scans = [pad_scan(frame.points, SCAN_BUCKET) for _, frame, _ in loaded]
+    keys = [frame_key(settings.seed, frame_id) for frame_id, _, _ in loaded]
 
-    def fit(points, key, config):
+    def fit(i, config):
         t0 = time.perf_counter()
-        scan = pad_scan(points, SCAN_BUCKET)
-        jax.block_until_ready(_ground(scan.points, scan.mask, key, ground_config=config,
-                                      ground_method="gp"))
+        jax.block_until_ready(_ground(scans[i].points, scans[i].mask, keys[i],
+                                      ground_config=config, ground_method="gp"))
         return time.perf_counter() - t0
 
-    keys = [frame_key(settings.seed, frame_id) for frame_id, _, _ in loaded]
     for config in variants.values():  # compile each first
-        fit(loaded[0][1].points, keys[0], config)
+        fit(0, config)
     for _ in range(repeats):
-        for i, (_, frame, _) in enumerate(loaded):
+        for i in range(len(loaded)):
             for name, config in variants.items():
-                times[name][i].append(fit(frame.points, keys[i], config))
+                times[name][i].append(fit(i, config))
     return {name: float(np.mean([1000 * np.median(t) for t in per])) for name, per in
             times.items()}
 
