@@ -260,8 +260,9 @@ def main(argv=None) -> int:
         base_ground = []
         for _ in range(args.repeats):
             base_ground.append([1000 * _baseline_ground(points) for _, points, _ in frames])
-        ground_ms = float(np.mean(np.median(np.array(base_ground), axis=0)))
-        base_split = {"ground": ground_ms, "rest": float(np.mean(base_ms)) - ground_ms}
+        base_ground_ms = float(np.mean(np.median(np.array(base_ground), axis=0)))
+        base_split = {"ground": base_ground_ms,
+                      "rest": float(np.mean(base_ms)) - base_ground_ms}
         ratios = {k: base_split[k] / grouped[k] for k in grouped}
     variants = (ground_variant_ms(loaded, settings, args.repeats) if args.ground_variants
                 else {})
