@@ -136,41 +136,41 @@ def ground_variant_ms(loaded, settings: FrameSettings, repeats: int) -> dict[str
     split and the baseline's ground are timed) of each of :func:`ground_variants`, the variants
     alternated."""
     from occjax.data.objects import pad_scan
-    from occjax.frame import SCAN_BUCKET, _ground
+    from occjax.frame import SCAN_BUCKET
 
     variants = ground_variants(settings.ground)
     times = {name: [[] for _ in loaded] for name in variants}
     scans = [pad_scan(frame.points, SCAN_BUCKET) for _, frame, _ in loaded]
     keys = [frame_key(settings.seed, frame_id) for frame_id, _, _ in loaded]
-
-    def fit(i, config):
-        t0 = time.perf_counter()
-        jax.block_until_ready(_ground(scans[i].points, scans[i].mask, keys[i],
-                                      ground_config=config, ground_method="gp"))
-        return time.perf_counter() - t0
-
     for config in variants.values():  # compile each first
-        fit(0, config)
+        _ground_seconds(scans[0], keys[0], config, settings.ground_method)
     for _ in range(repeats):
         for i in range(len(loaded)):
             for name, config in variants.items():
-                times[name][i].append(fit(i, config))
+                times[name][i].append(
+                    _ground_seconds(scans[i], keys[i], config, settings.ground_method))
     return {name: float(np.mean([1000 * np.median(t) for t in per])) for name, per in
             times.items()}
+
+
+def _ground_seconds(scan, key, config: GroundConfig, method: str) -> float:
+    """Seconds of training's ground fit (``occjax.frame._ground``) of a padded scan."""
+    from occjax.frame import _ground
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(_ground(scan.points, scan.mask, key, ground_config=config,
+                                  ground_method=method))
+    return time.perf_counter() - t0
 
 
 def _first_pass_ground(frame_id: str, points, settings: FrameSettings) -> float:
     """Seconds of the ground fit of one frame without its second pass."""
     from occjax.data.objects import pad_scan
-    from occjax.frame import SCAN_BUCKET, _ground
+    from occjax.frame import SCAN_BUCKET
 
     first = dataclasses.replace(settings.ground, second_pass=False)
-    scan = pad_scan(points, SCAN_BUCKET)
-    key = frame_key(settings.seed, frame_id)
-    t0 = time.perf_counter()
-    jax.block_until_ready(_ground(scan.points, scan.mask, key, ground_config=first,
-                                  ground_method=settings.ground_method))
-    return time.perf_counter() - t0
+    return _ground_seconds(pad_scan(points, SCAN_BUCKET), frame_key(settings.seed, frame_id),
+                           first, settings.ground_method)
 
 
 def stage_split(loaded, settings: FrameSettings, repeats: int) -> dict:
